@@ -1,0 +1,68 @@
+"""Input checks that run before any work, on concrete (non-traced) values only.
+
+Under `jit`/`vmap` the leaves are tracers and cannot be inspected in Python; those cases are
+checked inside the computation with `eqx.error_if` where it matters.
+"""
+
+import jax
+import numpy as np
+
+
+def is_concrete(value) -> bool:
+    """True when `value` holds data that Python can inspect (not a tracer)."""
+    leaves = jax.tree_util.tree_leaves(value)
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
+
+
+def check_positive(name: str, value, *, what: str = "", allow_zero: bool = False) -> None:
+    """Raise ValueError unless every entry of a concrete `value` is finite and > 0 (>= 0)."""
+    if not is_concrete(value):
+        return
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {value!r}. {what}".strip())
+    if not np.all(arr >= 0 if allow_zero else arr > 0):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be {bound}, got {value!r}. {what}".strip())
+
+
+def check_finite(name: str, value, *, what: str = "") -> None:
+    """Raise ValueError if a concrete `value` contains NaN or inf."""
+    if not is_concrete(value):
+        return
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))
+        first = tuple(int(i) for i in bad[0]) if bad.size else ()
+        raise ValueError(
+            f"{name} contains NaN or inf (first at index {first}). {what}".strip()
+        )
+
+
+def check_covariance(name: str, matrix, *, definite: bool = True) -> None:
+    """Raise ValueError unless a concrete square `matrix` is symmetric positive (semi)definite.
+
+    Args:
+        name: how the message names the matrix ("P0", "Q", "R").
+        matrix: shape (n, n).
+        definite: require positive definite (True) or only positive semidefinite (False).
+    """
+    if not is_concrete(matrix):
+        return
+    m = np.asarray(matrix, dtype=float)
+    if m.ndim != 2 or m.shape[0] != m.shape[1]:
+        raise ValueError(f"{name} must be a square matrix, got shape {m.shape}.")
+    if not np.all(np.isfinite(m)):
+        raise ValueError(f"{name} contains NaN or inf.")
+    scale = max(1.0, float(np.abs(m).max()))
+    if not np.allclose(m, m.T, rtol=1e-10, atol=1e-12 * scale):
+        raise ValueError(f"{name} must be symmetric.")
+    smallest = float(np.linalg.eigvalsh(m).min())
+    if definite and smallest <= 0:
+        raise ValueError(
+            f"{name} must be positive definite; its smallest eigenvalue is {smallest:.3g}."
+        )
+    if not definite and smallest < -1e-12 * scale:
+        raise ValueError(
+            f"{name} must be positive semidefinite; its smallest eigenvalue is {smallest:.3g}."
+        )

@@ -1,0 +1,1 @@
+"""The physics, shared by the true plant and the nonlinear deterministic design model."""

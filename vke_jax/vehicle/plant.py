@@ -1,0 +1,304 @@
+"""The 9-state true vehicle model and `simulate` (thesis eqs (1)-(26), MODEL.md sec. 3-5).
+
+State x = [vx, vy, r, omega_f, omega_r, z_s, theta, z_s_dot, theta_dot] in
+[m/s, m/s, rad/s, rad/s, rad/s, m, rad, m/s, rad/s].
+"""
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._checks import check_finite, is_concrete
+from .._types import Array, Bool, Float, Int, ScalarLike
+from ..maneuvers import AbstractManeuver
+from .body import (
+    heave_pitch_accelerations,
+    normal_loads,
+    planar_accelerations,
+    suspension_forces,
+    wheel_accelerations,
+)
+from .params import BurckhardtParams, VehicleParams
+from .tire import tire_forces
+
+STATE_NAMES = ("vx", "vy", "r", "omega_f", "omega_r", "z_s", "theta", "z_s_dot", "theta_dot")
+FORCE_NAMES = ("Fxf", "Fyf", "Fxr", "Fyr")
+# Below this longitudinal speed the slips (divided by the contact speed) are ill-conditioned
+# and the thesis' model is not meant to be used: the car is essentially stopped.
+MIN_SPEED = 1.0
+
+
+def initial_state(vx0: ScalarLike = 25.0, vehicle: VehicleParams | None = None) -> Float[Array, " 9"]:
+    """The thesis' initial state, eq (36): rolling straight at `vx0` [m/s], wheels free-rolling."""
+    vehicle = VehicleParams() if vehicle is None else vehicle
+    omega = vx0 / vehicle.Rw
+    zero = jnp.zeros(())
+    return jnp.stack([jnp.asarray(vx0, float), zero, zero, omega, omega, zero, zero, zero, zero])
+
+
+class PlantOutputs(eqx.Module):
+    """Everything the plant computes at one instant, besides the state derivative.
+
+    Attributes:
+        forces: (4,) tire forces [Fxf, Fyf, Fxr, Fyr] [N].
+        loads: (2,) normal loads [Fzf, Fzr] [N].
+        accelerations: (2,) sensed accelerations [ax, ay] [m/s^2] (eqs (11)-(12)).
+    """
+
+    forces: Float[Array, " 4"]
+    loads: Float[Array, " 2"]
+    accelerations: Float[Array, " 2"]
+
+
+def plant_dynamics(
+    x: Float[Array, " 9"],
+    delta: ScalarLike,
+    Tb: ScalarLike,
+    lam: ScalarLike,
+    vehicle: VehicleParams,
+    tire: BurckhardtParams,
+) -> tuple[Float[Array, " 9"], PlantOutputs]:
+    """The plant's vector field x_dot = f(x, u1) and its outputs, eqs (1)-(26).
+
+    Args:
+        x: state (9,), see the module docstring.
+        delta: steer angle [rad]. Tb: total brake torque [N m]. lam: friction scale [-].
+        vehicle, tire: parameters.
+
+    Returns:
+        (x_dot (9,), PlantOutputs).
+    """
+    vx, vy, r, wf, wr, zs, theta, zs_dot, theta_dot = x
+    Sf, Sr = suspension_forces(zs, theta, zs_dot, theta_dot, vehicle)
+    Fzf, Fzr = normal_loads(Sf, Sr, vehicle)
+    forces = tire_forces(vx, vy, r, wf, wr, delta, Fzf, Fzr, lam, vehicle, tire)
+    vx_dot, vy_dot, r_dot, ax, ay = planar_accelerations(vx, vy, r, delta, forces, vehicle)
+    wf_dot, wr_dot = wheel_accelerations(forces[0], forces[2], Tb, vehicle)
+    zs_ddot, theta_ddot = heave_pitch_accelerations(Sf, Sr, delta, forces, vehicle)
+    x_dot = jnp.stack(
+        [vx_dot, vy_dot, r_dot, wf_dot, wr_dot, zs_dot, theta_dot, zs_ddot, theta_ddot]
+    )
+    outputs = PlantOutputs(
+        forces=jnp.stack(forces), loads=jnp.stack([Fzf, Fzr]), accelerations=jnp.stack([ax, ay])
+    )
+    return x_dot, outputs
+
+
+def plant_vector_field(t, x, args):
+    """diffrax vector field: args = (vehicle, tire, maneuver)."""
+    vehicle, tire, maneuver = args
+    delta, Tb, lam = maneuver.inputs(t)
+    return plant_dynamics(x, delta, Tb, lam, vehicle, tire)[0]
+
+
+class SolverStats(eqx.Module):
+    """Step statistics of one adaptive solve (as the thesis' Table 3 reports).
+
+    Attributes:
+        num_steps: steps attempted. num_accepted, num_rejected: accepted / rejected steps.
+        min_step, mean_step: smallest and mean accepted step [s] (NaN when not recorded).
+        success: whether the solve reached the final time.
+    """
+
+    num_steps: Int[Array, ""]
+    num_accepted: Int[Array, ""]
+    num_rejected: Int[Array, ""]
+    min_step: Float[Array, ""]
+    mean_step: Float[Array, ""]
+    success: Bool[Array, ""]
+
+
+class Trajectory(eqx.Module):
+    """A simulated run sampled at the sensor times.
+
+    Attributes:
+        ts: (T,) sample times [s].
+        states: (T, 9) true states (see `STATE_NAMES`).
+        forces: (T, 4) tire forces [Fxf, Fyf, Fxr, Fyr] [N].
+        loads: (T, 2) normal loads [Fzf, Fzr] [N].
+        accelerations: (T, 2) [ax, ay] [m/s^2], eqs (11)-(12).
+        inputs: (T, 2) [delta [rad], Tb [N m]].
+        lam: (T,) friction scale [-].
+        stats: the solver's step statistics.
+
+    At a manoeuvre's jump time, the row shows the manoeuvre's own value at that instant (its
+    docstring says which side); states are continuous there.
+    """
+
+    ts: Float[Array, " T"]
+    states: Float[Array, "T 9"]
+    forces: Float[Array, "T 4"]
+    loads: Float[Array, "T 2"]
+    accelerations: Float[Array, "T 2"]
+    inputs: Float[Array, "T 2"]
+    lam: Float[Array, " T"]
+    stats: SolverStats
+
+
+def sample_times(rate: float = 1000.0, duration: float = 3.0) -> Float[Array, " T"]:
+    """Sample times t = 0, 1/rate, ..., up to `duration` inclusive [s].
+
+    Args:
+        rate: sample rate [Hz], > 0 (a Python number: it sets the array length).
+        duration: run length [s], > 0.
+
+    Returns:
+        (floor(duration * rate + 1e-9) + 1,) times; 3001 at 1000 Hz over 3 s.
+    """
+    rate, duration = float(rate), float(duration)
+    if not rate > 0 or not np.isfinite(rate):
+        raise ValueError(f"the sample rate must be a positive number of Hz, got {rate}.")
+    if not duration > 0 or not np.isfinite(duration):
+        raise ValueError(f"the duration must be a positive number of seconds, got {duration}.")
+    n = int(np.floor(duration * rate + 1e-9)) + 1
+    return jnp.arange(n, dtype=float) / rate
+
+
+def _check_ts(ts) -> None:
+    if not is_concrete(ts):
+        return
+    arr = np.asarray(ts, float)
+    if arr.ndim != 1 or arr.size < 2:
+        raise ValueError(f"sample times must be a 1-D array of at least 2 times, got {arr.shape}.")
+    check_finite("sample times", arr)
+    if arr[0] < 0:
+        raise ValueError(f"sample times must start at t >= 0, got {arr[0]}.")
+    steps = np.diff(arr)
+    if np.any(steps <= 0):
+        i = int(np.argmax(steps <= 0)) + 1
+        raise ValueError(
+            f"sample times must be strictly increasing; sample {i} (t = {arr[i]}) does not "
+            "increase. Pass sorted, distinct times."
+        )
+
+
+def _check_x0(x0) -> None:
+    if not is_concrete(x0):
+        return
+    arr = np.asarray(x0, float)
+    if arr.shape != (9,):
+        raise ValueError(
+            f"x0 must have shape (9,) = {list(STATE_NAMES)}, got {arr.shape}. For a batch, "
+            "use jax.vmap over simulate."
+        )
+    check_finite("x0", arr)
+    if arr[0] < MIN_SPEED:
+        raise ValueError(
+            f"x0[0] = vx0 = {arr[0]} m/s: the slips are undefined at low speed; vx0 must be "
+            f">= MIN_SPEED = {MIN_SPEED} m/s."
+        )
+
+
+def simulate(
+    vehicle: VehicleParams,
+    tire: BurckhardtParams,
+    maneuver: AbstractManeuver,
+    x0: Float[Array, " 9"] | None = None,
+    *,
+    rate: float = 1000.0,
+    duration: float = 3.0,
+    ts: Float[Array, " T"] | None = None,
+    rtol: float = 1e-8,
+    atol: float = 1e-8,
+    solver: diffrax.AbstractAdaptiveSolver | None = None,
+    max_steps: int = 16384,
+    record_steps: bool = True,
+    throw: bool = True,
+) -> Trajectory:
+    """Simulate the true vehicle, saving at the sensor sample times.
+
+    Uses diffrax with an adaptive solver (default `Tsit5`) and a PID step-size controller
+    that steps exactly to the manoeuvre's jump times (so no step straddles a jump). It `jit`s,
+    `vmap`s over any numeric leaf of the arguments, and differentiates (reverse mode through
+    `diffrax.RecursiveCheckpointAdjoint`).
+
+    Args:
+        vehicle: vehicle parameters.
+        tire: Burckhardt tire parameters.
+        maneuver: the inputs and road friction over time.
+        x0: (9,) initial state; default `initial_state(25.0)`, the thesis' eq (36).
+        rate: sensor sample rate [Hz] (ignored when `ts` is given).
+        duration: run length [s] (ignored when `ts` is given).
+        ts: (T,) explicit, strictly increasing sample times [s], starting at t0 = ts[0].
+        rtol, atol: the solver's relative/absolute tolerances.
+        solver: a diffrax adaptive solver.
+        max_steps: the solver's step budget.
+        record_steps: record the accepted step times to report min/mean step sizes (costs
+            `max_steps` floats of memory per run).
+        throw: raise when the solve fails (diffrax's message says why). With False the
+            failure is reported in `stats.success` and the states after it are NaN/inf.
+
+    Returns:
+        A `Trajectory`.
+
+    Example:
+        >>> from vke_jax import VehicleParams, BurckhardtParams, ThesisManeuver, simulate
+        >>> traj = simulate(VehicleParams(), BurckhardtParams(), ThesisManeuver())
+        >>> traj.states.shape
+        (3001, 9)
+    """
+    ts = sample_times(rate, duration) if ts is None else jnp.asarray(ts, float)
+    _check_ts(ts)
+    x0 = initial_state(25.0, vehicle) if x0 is None else jnp.asarray(x0, float)
+    _check_x0(x0)
+    if not (rtol > 0 and atol > 0):
+        raise ValueError(f"rtol and atol must be > 0, got rtol={rtol}, atol={atol}.")
+    x0 = eqx.error_if(x0, x0[0] < MIN_SPEED, f"vx0 must be >= MIN_SPEED = {MIN_SPEED} m/s.")
+
+    solver = diffrax.Tsit5() if solver is None else solver
+    controller = diffrax.ClipStepSizeController(
+        diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=maneuver.jump_times()
+    )
+    subs = [diffrax.SubSaveAt(ts=ts)]
+    if record_steps:
+        subs.append(diffrax.SubSaveAt(steps=True, fn=lambda t, y, args: t))
+    args = (vehicle, tire, maneuver)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(plant_vector_field),
+        solver,
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=None,
+        y0=x0,
+        args=args,
+        saveat=diffrax.SaveAt(subs=subs),
+        stepsize_controller=controller,
+        max_steps=max_steps,
+        throw=throw,
+    )
+    states = sol.ys[0]
+    inputs = jax.vmap(maneuver.inputs)(ts)
+    _, outputs = jax.vmap(plant_dynamics, in_axes=(0, 0, 0, 0, None, None))(
+        states, *inputs, vehicle, tire
+    )
+    num_accepted = sol.stats["num_accepted_steps"]
+    mean_step = (ts[-1] - ts[0]) / jnp.maximum(num_accepted, 1)
+    if record_steps:
+        step_ends = sol.ys[1]
+        starts = jnp.concatenate([ts[:1], step_ends[:-1]])
+        sizes = step_ends - starts
+        # Steps that end a hair before a jump time are clipped by the controller; they are
+        # reported like any other accepted step.
+        min_step = jnp.min(jnp.where(jnp.isfinite(sizes), sizes, jnp.inf))
+    else:
+        min_step = jnp.full((), jnp.nan)
+    stats = SolverStats(
+        num_steps=sol.stats["num_steps"],
+        num_accepted=num_accepted,
+        num_rejected=sol.stats["num_rejected_steps"],
+        min_step=min_step,
+        mean_step=mean_step,
+        success=sol.result == diffrax.RESULTS.successful,
+    )
+    return Trajectory(
+        ts=ts,
+        states=states,
+        forces=outputs.forces,
+        loads=outputs.loads,
+        accelerations=outputs.accelerations,
+        inputs=jnp.stack(inputs[:2], axis=-1),
+        lam=inputs[2],
+        stats=stats,
+    )

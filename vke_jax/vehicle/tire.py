@@ -1,0 +1,144 @@
+"""Slips and the combined-slip Burckhardt tire forces (thesis eqs (15)-(26), MODEL.md sec. 4).
+
+The force law is F = mu(s)/s * Fz * [sx, sy]. The ratio mu(s)/s is 0/0 at zero slip, which
+happens exactly at t = 0 on the rear axle of the thesis manoeuvre. It is evaluated here in a
+form that is exact, continuous and has finite gradients at s = 0 (and at zero lateral slip):
+`expm1` away from zero and its Taylor series near zero, chosen with the "double where" idiom
+so that the unused branch never produces NaN gradients; the slip norm uses the same idiom.
+The thesis' threshold rule (F = 0 below s = 0.001, eq (32)) is available for comparison.
+"""
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from .._types import Array, Float, ScalarLike
+from .params import BurckhardtParams, VehicleParams
+
+# Below this x = c2 s the series of (1 - exp(-x))/x is used; its truncation error
+# (x^4/120 < 1e-26) is far below float64 resolution.
+_SERIES_BELOW = 1e-6
+# The thesis' eq (32) threshold on the resultant slip.
+THESIS_SLIP_THRESHOLD = 1e-3
+
+
+def safe_norm(a: Float[Array, "*b"], b: Float[Array, "*b"]) -> Float[Array, "*b"]:
+    """Euclidean norm hypot(a, b) whose gradient is 0 (not NaN) at a = b = 0."""
+    sq = a * a + b * b
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def one_minus_exp_over_x(x: Float[Array, "*b"]) -> Float[Array, "*b"]:
+    """(1 - exp(-x))/x for x >= 0, exact and smooth through x = 0 (value 1, slope -1/2)."""
+    small = x < _SERIES_BELOW
+    x_safe = jnp.where(small, 1.0, x)
+    series = 1.0 - x / 2.0 + x * x / 6.0
+    return jnp.where(small, series, -jnp.expm1(-x_safe) / x_safe)
+
+
+def burckhardt_mu(s: Float[Array, "*b"], tire: BurckhardtParams) -> Float[Array, "*b"]:
+    """Friction coefficient mu(s) = c1 (1 - exp(-c2 s)) - c3 s, lambda = 1 (eqs (23)-(24)).
+
+    Args:
+        s: resultant slip [-], >= 0.
+        tire: Burckhardt coefficients.
+
+    Returns:
+        mu, same shape as `s` [-].
+    """
+    return tire.c1 * (1.0 - jnp.exp(-tire.c2 * s)) - tire.c3 * s
+
+
+def burckhardt_mu_over_s(s: Float[Array, "*b"], tire: BurckhardtParams) -> Float[Array, "*b"]:
+    """mu(s)/s with its exact limit c1 c2 - c3 at s = 0 (eq (30)), finite gradients there."""
+    return tire.c1 * tire.c2 * one_minus_exp_over_x(tire.c2 * s) - tire.c3
+
+
+class AxleSlip(eqx.Module):
+    """Kinematics of one axle's tire contact (thesis eqs (15)-(22)).
+
+    Attributes:
+        alpha: slip angle [rad].
+        speed: contact-point speed v_i [m/s].
+        sx, sy: longitudinal and lateral slip [-].
+        s: resultant slip [-].
+    """
+
+    alpha: Float[Array, ""]
+    speed: Float[Array, ""]
+    sx: Float[Array, ""]
+    sy: Float[Array, ""]
+    s: Float[Array, ""]
+
+
+def axle_slip(
+    vx: ScalarLike, v_lat: ScalarLike, omega: ScalarLike, steer: ScalarLike, Rw: ScalarLike
+) -> AxleSlip:
+    """Slips of one axle, eqs (15)-(22).
+
+    Args:
+        vx: longitudinal body speed [m/s], > 0.
+        v_lat: lateral speed of the axle, vy + Lf r (front) or vy - Lr r (rear) [m/s].
+        omega: wheel spin rate [rad/s].
+        steer: road-wheel steer angle of the axle [rad] (0 at the rear).
+        Rw: wheel radius [m].
+
+    Returns:
+        The axle's `AxleSlip`.
+    """
+    alpha = steer - jnp.arctan(v_lat / vx)
+    speed = jnp.hypot(v_lat, vx)
+    rolling = Rw * omega
+    sx = (rolling * jnp.cos(alpha) - speed) / speed
+    sy = rolling * jnp.sin(alpha) / speed
+    return AxleSlip(alpha=alpha, speed=speed, sx=sx, sy=sy, s=safe_norm(sx, sy))
+
+
+def combined_slip_force(
+    slip: AxleSlip,
+    Fz: ScalarLike,
+    lam: ScalarLike,
+    tire: BurckhardtParams,
+) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """Longitudinal and lateral tire force of one axle, eqs (25)-(26).
+
+    Args:
+        slip: the axle's slips.
+        Fz: normal load [N].
+        lam: friction scale lambda [-] (road property; 1 on the thesis' dry road).
+        tire: Burckhardt coefficients and the zero-slip rule (`tire.zero_slip`).
+
+    Returns:
+        (Fx, Fy) [N] in the wheel's frame, as the thesis defines them.
+    """
+    ratio = lam * burckhardt_mu_over_s(slip.s, tire) * Fz
+    if tire.zero_slip == "threshold":
+        ratio = jnp.where(slip.s > THESIS_SLIP_THRESHOLD, ratio, 0.0)
+    return ratio * slip.sx, ratio * slip.sy
+
+
+def tire_forces(
+    vx: ScalarLike,
+    vy: ScalarLike,
+    r: ScalarLike,
+    omega_f: ScalarLike,
+    omega_r: ScalarLike,
+    delta: ScalarLike,
+    Fzf: ScalarLike,
+    Fzr: ScalarLike,
+    lam: ScalarLike,
+    vehicle: VehicleParams,
+    tire: BurckhardtParams,
+) -> tuple[Float[Array, ""], Float[Array, ""], Float[Array, ""], Float[Array, ""]]:
+    """Tire forces of both axles (Fxf, Fyf, Fxr, Fyr) [N], eqs (15)-(26).
+
+    Args:
+        vx, vy: body velocity [m/s] (vx > 0). r: yaw rate [rad/s].
+        omega_f, omega_r: wheel spin rates [rad/s]. delta: front steer angle [rad].
+        Fzf, Fzr: normal loads [N]. lam: friction scale [-].
+    """
+    front = axle_slip(vx, vy + vehicle.Lf * r, omega_f, delta, vehicle.Rw)
+    rear = axle_slip(vx, vy - vehicle.Lr * r, omega_r, 0.0, vehicle.Rw)
+    Fxf, Fyf = combined_slip_force(front, Fzf, lam, tire)
+    Fxr, Fyr = combined_slip_force(rear, Fzr, lam, tire)
+    return Fxf, Fyf, Fxr, Fyr
