@@ -541,7 +541,8 @@ def run_ls(ts, delta, Tb, z, e, Q0=0.1, P0=1e6, R0=R0_DEFAULT, p=None):
     Args:
         ts: sample times (T,); delta, Tb: inputs (T,); z: measurements (T, 5).
         e: initial offset; ``x0 = [vx0 - e, e, e, wf0, wr0, 0, ..., 0]``.
-        Q0: process-noise intensity; P0: initial variance; R0: measurement variances.
+        Q0: process-noise intensity, a scalar (``Q = Q0 I``, the thesis) or the diagonal (17,).
+        P0: initial variance; R0: measurement variances.
         p: parameters.
 
     Returns:
@@ -559,7 +560,7 @@ def run_ls(ts, delta, Tb, z, e, Q0=0.1, P0=1e6, R0=R0_DEFAULT, p=None):
         z,
         x0,
         P0 * np.eye(17),
-        Q0 * np.eye(17),
+        np.diag(np.broadcast_to(np.asarray(Q0, dtype=float), (17,))),
         np.diag(R0),
     )
 

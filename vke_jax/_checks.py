@@ -34,9 +34,7 @@ def check_finite(name: str, value, *, what: str = "") -> None:
     if not np.all(np.isfinite(arr)):
         bad = np.argwhere(~np.isfinite(arr))
         first = tuple(int(i) for i in bad[0]) if bad.size else ()
-        raise ValueError(
-            f"{name} contains NaN or inf (first at index {first}). {what}".strip()
-        )
+        raise ValueError(f"{name} contains NaN or inf (first at index {first}). {what}".strip())
 
 
 def check_covariance(name: str, matrix, *, definite: bool = True) -> None:

@@ -3,6 +3,19 @@
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
 Scalar = Float[Array, ""]
-ScalarLike = float | Float[ArrayLike, ""]
+# Python ints are accepted wherever a float is (beartype does not apply the int -> float
+# "numeric tower" of PEP 484 by default, so `rate=200` would otherwise be rejected).
+RealLike = float | int
+ScalarLike = float | int | Float[ArrayLike, ""]
 
-__all__ = ["Array", "ArrayLike", "Bool", "Float", "Int", "PRNGKeyArray", "Scalar", "ScalarLike"]
+__all__ = [
+    "Array",
+    "ArrayLike",
+    "Bool",
+    "Float",
+    "Int",
+    "PRNGKeyArray",
+    "RealLike",
+    "Scalar",
+    "ScalarLike",
+]

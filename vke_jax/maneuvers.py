@@ -48,8 +48,8 @@ class AbstractManeuver(eqx.Module):
     def jump_times(self) -> Float[Array, " jumps"]:
         """Times [s] where any signal jumps or kinks; the solver steps exactly to them."""
 
-    def inputs(self, t: Float[Array, ""]) -> tuple[Float[Array, ""], Float[Array, ""], Float[Array, ""]]:
-        """(delta, Tb, lambda) at time t [rad, N m, -]."""
+    def inputs(self, t: ScalarLike) -> tuple[Float[Array, ""], Float[Array, ""], Float[Array, ""]]:
+        """(delta, Tb, lambda) at time t [rad, N m, -]; `t` may be a Python float."""
         t = jnp.asarray(t, dtype=float)
         return (
             jnp.asarray(self.steer(t), dtype=float),
@@ -94,7 +94,9 @@ class ThesisManeuver(AbstractManeuver):
         return jnp.where(t <= self.drop_time, self.lam_before, self.lam_after)
 
     def jump_times(self):
-        return jnp.stack([jnp.asarray(self.drop_time, float), jnp.asarray(self.release_time, float)])
+        return jnp.stack(
+            [jnp.asarray(self.drop_time, float), jnp.asarray(self.release_time, float)]
+        )
 
 
 class StepSteer(AbstractManeuver):
@@ -173,8 +175,9 @@ class SineWithDwell(AbstractManeuver):
     def jump_times(self):
         quarter = 0.25 / self.frequency
         t0 = jnp.asarray(self.t_start, float)
-        return jnp.stack([t0, t0 + 3 * quarter, t0 + 3 * quarter + self.dwell,
-                          t0 + 4 * quarter + self.dwell])
+        return jnp.stack(
+            [t0, t0 + 3 * quarter, t0 + 3 * quarter + self.dwell, t0 + 4 * quarter + self.dwell]
+        )
 
 
 class FrictionStep(AbstractManeuver):

@@ -10,21 +10,24 @@ import jax
 import jax.numpy as jnp
 
 from ._checks import check_covariance
-from ._types import Array, Float, PRNGKeyArray
+from ._types import Array, ArrayLike, Float, PRNGKeyArray
 from .vehicle.plant import Trajectory
 
 SENSOR_NAMES = ("r", "omega_f", "omega_r", "ax", "ay")
 DEFAULT_R0 = (1e-5, 0.1, 0.1, 0.01, 0.01)
 
 
-def as_covariance(R: Float[Array, "..."] | tuple, dim: int, name: str) -> Float[Array, "n n"]:
-    """A covariance from a (dim,) diagonal or a (dim, dim) matrix, checked positive definite."""
+def as_covariance(
+    R: Float[ArrayLike, "..."] | tuple, dim: int, name: str, *, definite: bool = True
+) -> Float[Array, "n n"]:
+    """A covariance from a (dim,) diagonal or a (dim, dim) matrix, checked positive
+    definite (or semidefinite with `definite=False`) when its values are concrete."""
     R = jnp.asarray(R, float)
     if R.shape == (dim,):
         R = jnp.diag(R)
     if R.shape != (dim, dim):
         raise ValueError(f"{name} must have shape ({dim},) or ({dim}, {dim}), got {R.shape}.")
-    check_covariance(name, R)
+    check_covariance(name, R, definite=definite)
     return R
 
 
@@ -34,7 +37,7 @@ def true_measurements(traj: Trajectory) -> Float[Array, "T 5"]:
 
 
 def sample_sensors(
-    traj: Trajectory, *, key: PRNGKeyArray, R0: Float[Array, "..."] | tuple = DEFAULT_R0
+    traj: Trajectory, *, key: PRNGKeyArray, R0: Float[ArrayLike, "..."] | tuple = DEFAULT_R0
 ) -> Float[Array, "T 5"]:
     """Noisy measurements z = [r, omega_f, omega_r, ax, ay] + n at the trajectory's times.
 

@@ -3,10 +3,11 @@
 import argparse
 import sys
 
+from . import reproduce as _reproduce
 from . import simulate as _simulate
 
 # Each subcommand module provides NAME, add_parser(subparsers) and run(args) -> int.
-SUBCOMMANDS = [_simulate]
+SUBCOMMANDS = [_simulate, _reproduce]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -46,7 +46,9 @@ def planar_accelerations(
     delta: ScalarLike,
     forces: tuple,
     vehicle: VehicleParams,
-) -> tuple[Float[Array, ""], Float[Array, ""], Float[Array, ""], Float[Array, ""], Float[Array, ""]]:
+) -> tuple[
+    Float[Array, ""], Float[Array, ""], Float[Array, ""], Float[Array, ""], Float[Array, ""]
+]:
     """Planar body motion, eqs (1)-(3) (eq (2) corrected) and the sensed accelerations.
 
     Args:

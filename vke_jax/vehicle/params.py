@@ -65,16 +65,23 @@ class VehicleParams(eqx.Module):
 
     def __check_init__(self):
         for name in ("m", "mb", "mf", "mr", "Iz", "Ip", "Iw"):
-            check_positive(f"VehicleParams.{name}", getattr(self, name), what="Masses and "
-                           "inertias are in kg and kg m^2 and must be positive.")
+            check_positive(
+                f"VehicleParams.{name}",
+                getattr(self, name),
+                what="Masses and inertias are in kg and kg m^2 and must be positive.",
+            )
         for name in ("Lf", "Lr", "Rw", "Ksf", "Ksr", "g"):
             check_positive(f"VehicleParams.{name}", getattr(self, name))
         for name in ("hf", "hr", "Bsf", "Bsr"):
             # Zero is physical here (no damping, CG at wheel height); negative is not.
             check_positive(f"VehicleParams.{name}", getattr(self, name), allow_zero=True)
         check_positive("VehicleParams.Kb", self.Kb, allow_zero=True)
-        check_positive("1 - VehicleParams.Kb", 1.0 - self.Kb, allow_zero=True,
-                       what="Kb is the front share of brake torque, in [0, 1].")
+        check_positive(
+            "1 - VehicleParams.Kb",
+            1.0 - self.Kb,
+            allow_zero=True,
+            what="Kb is the front share of brake torque, in [0, 1].",
+        )
         if self.pitch_model not in ("thesis", "textbook"):
             raise ValueError(
                 f"pitch_model must be 'thesis' or 'textbook', got {self.pitch_model!r}."
@@ -105,9 +112,7 @@ class BurckhardtParams(eqx.Module):
         check_positive("BurckhardtParams.c1", self.c1)
         check_positive("BurckhardtParams.c2", self.c2)
         if self.zero_slip not in ("exact", "threshold"):
-            raise ValueError(
-                f"zero_slip must be 'exact' or 'threshold', got {self.zero_slip!r}."
-            )
+            raise ValueError(f"zero_slip must be 'exact' or 'threshold', got {self.zero_slip!r}.")
 
 
 # Burckhardt, M. (1993), "Fahrwerktechnik: Radschlupf-Regelsysteme", Vogel, Würzburg, as

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import check_finite, is_concrete
-from .._types import Array, Bool, Float, Int, ScalarLike
+from .._types import Array, ArrayLike, Bool, Float, Int, RealLike, ScalarLike
 from ..maneuvers import AbstractManeuver
 from .body import (
     heave_pitch_accelerations,
@@ -30,7 +30,9 @@ FORCE_NAMES = ("Fxf", "Fyf", "Fxr", "Fyr")
 MIN_SPEED = 1.0
 
 
-def initial_state(vx0: ScalarLike = 25.0, vehicle: VehicleParams | None = None) -> Float[Array, " 9"]:
+def initial_state(
+    vx0: ScalarLike = 25.0, vehicle: VehicleParams | None = None
+) -> Float[Array, " 9"]:
     """The thesis' initial state, eq (36): rolling straight at `vx0` [m/s], wheels free-rolling."""
     vehicle = VehicleParams() if vehicle is None else vehicle
     omega = vx0 / vehicle.Rw
@@ -137,7 +139,7 @@ class Trajectory(eqx.Module):
     stats: SolverStats
 
 
-def sample_times(rate: float = 1000.0, duration: float = 3.0) -> Float[Array, " T"]:
+def sample_times(rate: RealLike = 1000.0, duration: RealLike = 3.0) -> Float[Array, " T"]:
     """Sample times t = 0, 1/rate, ..., up to `duration` inclusive [s].
 
     Args:
@@ -191,17 +193,23 @@ def _check_x0(x0) -> None:
         )
 
 
+def _step_time(t, y, args):
+    # A module-level function, not a lambda: diffeqsolve's jit cache keys on it, and a fresh
+    # lambda per call would recompile every un-jitted `simulate` call.
+    return t
+
+
 def simulate(
     vehicle: VehicleParams,
     tire: BurckhardtParams,
     maneuver: AbstractManeuver,
-    x0: Float[Array, " 9"] | None = None,
+    x0: Float[ArrayLike, " 9"] | None = None,
     *,
-    rate: float = 1000.0,
-    duration: float = 3.0,
-    ts: Float[Array, " T"] | None = None,
-    rtol: float = 1e-8,
-    atol: float = 1e-8,
+    rate: RealLike = 1000.0,
+    duration: RealLike = 3.0,
+    ts: Float[ArrayLike, " T"] | None = None,
+    rtol: ScalarLike = 1e-8,
+    atol: ScalarLike = 1e-8,
     solver: diffrax.AbstractAdaptiveSolver | None = None,
     max_steps: int = 16384,
     record_steps: bool = True,
@@ -243,17 +251,20 @@ def simulate(
     _check_ts(ts)
     x0 = initial_state(25.0, vehicle) if x0 is None else jnp.asarray(x0, float)
     _check_x0(x0)
-    if not (rtol > 0 and atol > 0):
+    # Tolerances may be traced (e.g. swept under one `jit`); then only concrete ones are checked.
+    if is_concrete((rtol, atol)) and not (float(rtol) > 0 and float(atol) > 0):
         raise ValueError(f"rtol and atol must be > 0, got rtol={rtol}, atol={atol}.")
     x0 = eqx.error_if(x0, x0[0] < MIN_SPEED, f"vx0 must be >= MIN_SPEED = {MIN_SPEED} m/s.")
 
     solver = diffrax.Tsit5() if solver is None else solver
+    jumps = jnp.asarray(maneuver.jump_times(), float)
+    # diffrax's ClipStepSizeController indexes out of bounds with an empty jump_ts.
     controller = diffrax.ClipStepSizeController(
-        diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=maneuver.jump_times()
+        diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=jumps if jumps.size else None
     )
     subs = [diffrax.SubSaveAt(ts=ts)]
     if record_steps:
-        subs.append(diffrax.SubSaveAt(steps=True, fn=lambda t, y, args: t))
+        subs.append(diffrax.SubSaveAt(steps=True, fn=_step_time))
     args = (vehicle, tire, maneuver)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(plant_vector_field),

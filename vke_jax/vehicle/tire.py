@@ -14,8 +14,8 @@ import jax.numpy as jnp
 from .._types import Array, Float, ScalarLike
 from .params import BurckhardtParams, VehicleParams
 
-# Below this x = c2 s the series of (1 - exp(-x))/x is used; its truncation error
-# (x^4/120 < 1e-26) is far below float64 resolution.
+# Below this x = c2 s the series 1 - x/2 + x^2/6 of (1 - exp(-x))/x is used; its truncation
+# error (x^3/24 < 5e-20) is far below float64 resolution.
 _SERIES_BELOW = 1e-6
 # The thesis' eq (32) threshold on the resultant slip.
 THESIS_SLIP_THRESHOLD = 1e-3
@@ -46,7 +46,8 @@ def burckhardt_mu(s: Float[Array, "*b"], tire: BurckhardtParams) -> Float[Array,
     Returns:
         mu, same shape as `s` [-].
     """
-    return tire.c1 * (1.0 - jnp.exp(-tire.c2 * s)) - tire.c3 * s
+    # -expm1(-x), not 1 - exp(-x): the latter loses all relative precision at small slip.
+    return -tire.c1 * jnp.expm1(-tire.c2 * s) - tire.c3 * s
 
 
 def burckhardt_mu_over_s(s: Float[Array, "*b"], tire: BurckhardtParams) -> Float[Array, "*b"]:

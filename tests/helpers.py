@@ -1,0 +1,37 @@
+"""Shared test helpers. `tree_allclose` is the one place that owns comparison tolerances."""
+
+import jax
+import numpy as np
+
+# Default tolerances: "equal up to float64 round-off accumulated over a computation".
+RTOL = 1e-10
+ATOL = 1e-12
+
+
+def tree_allclose(a, b, rtol: float = RTOL, atol: float = ATOL) -> bool:
+    """True when pytrees `a` and `b` have the same structure and allclose leaves.
+
+    Leaves are compared with `|a - b| <= atol + rtol |b|` (NaNs equal NaNs). On a mismatch the
+    worst leaf is printed, so a failing `assert tree_allclose(...)` shows by how much.
+    """
+    leaves_a, tree_a = jax.tree_util.tree_flatten(a)
+    leaves_b, tree_b = jax.tree_util.tree_flatten(b)
+    if tree_a != tree_b:
+        print(f"tree structures differ:\n{tree_a}\n{tree_b}")
+        return False
+    ok = True
+    for i, (x, y) in enumerate(zip(leaves_a, leaves_b, strict=True)):
+        x, y = np.asarray(x), np.asarray(y)
+        if x.shape != y.shape:
+            print(f"leaf {i}: shapes differ, {x.shape} vs {y.shape}")
+            ok = False
+            continue
+        if not np.allclose(x, y, rtol=rtol, atol=atol, equal_nan=True):
+            diff = np.abs(x.astype(float) - y.astype(float))
+            j = np.unravel_index(np.nanargmax(diff), diff.shape) if diff.ndim else ()
+            print(
+                f"leaf {i}: max |a - b| = {diff[j]:.3g} at {j} (a = {x[j]!r}, b = {y[j]!r}); "
+                f"rtol={rtol}, atol={atol}"
+            )
+            ok = False
+    return ok

@@ -1,0 +1,124 @@
+"""The estimators of the thesis on one simulated record, with their default settings.
+
+`default_nd_options` and `DEFAULT_ND_Q_LAMBDA` are the robust ND defaults (see
+`docs/model.md`, "Robust ND start"); `thesis_nd_options` is the plain one-update-per-sample
+EKF that the thesis' discrete equivalent would be.
+"""
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from ._types import Array, Float, ScalarLike
+from .filters.ekf import FilterOptions, FilterResult, run_filter
+from .filters.kinematic import kinematic_estimate
+from .filters.linear_stochastic import LinearStochasticModel, ls_initial_state
+from .filters.nonlinear_deterministic import NonlinearDeterministicModel, nd_initial_state
+from .vehicle.plant import Trajectory
+
+ESTIMATE_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr")
+
+# The split start: the first 20 samples (20 ms at 1 kHz) assimilate each measurement as 12
+# re-linearised sub-updates whose information shares grow by 5x.
+DEFAULT_ND_OPTIONS = FilterOptions(splits=12, split_samples=20, split_ratio=5.0)
+THESIS_ND_OPTIONS = FilterOptions()
+# Random-walk intensity of lambda [1/s] in the default ND filter (the thesis uses 0).
+DEFAULT_ND_Q_LAMBDA = 0.01
+# Prior variance of the suspension states (z_s, z_s_dot, theta, theta_dot) in the default ND
+# filter [m^2, m^2/s^2, rad^2, rad^2/s^2]. The thesis' 1e6 treats a heave of a kilometre as
+# plausible; the suspension states are seen only through the product lambda * Fz, and with
+# that prior the filter explains the accelerations by absurd heave/pitch and a wrong lambda
+# (docs/model.md, "Robust ND start"). vx, vy, r and lambda keep the thesis' 1e6.
+DEFAULT_ND_SUSPENSION_P0 = 1.0
+
+
+def default_nd_model(**kwargs) -> NonlinearDeterministicModel:
+    """The default ND design model: thesis values plus `DEFAULT_ND_Q_LAMBDA` on lambda."""
+    kwargs.setdefault("q_lambda", DEFAULT_ND_Q_LAMBDA)
+    return NonlinearDeterministicModel(**kwargs)
+
+
+def thesis_nd_model(**kwargs) -> NonlinearDeterministicModel:
+    """The ND design model exactly as the thesis has it: Q = 0, exact wheel-speed inputs."""
+    kwargs.setdefault("wheel_speed_noise", None)
+    return NonlinearDeterministicModel(**kwargs)
+
+
+class EstimatorRun(eqx.Module):
+    """What one estimator produced on one record.
+
+    Attributes:
+        estimate: (T, 7) [vx, vy, r, Fxf, Fyf, Fxr, Fyr] (NaN where the estimator has none).
+        std: (T, 7) standard deviations from the covariance (NaN where none).
+        diverged: () whether the filter diverged.
+        lam: (T,) lambda estimate (NaN where none).
+        result: the full filter output, or None (kinematic).
+    """
+
+    estimate: Float[Array, "T 7"]
+    std: Float[Array, "T 7"]
+    diverged: Array
+    lam: Float[Array, " T"]
+    result: FilterResult | None
+
+
+def run_ls(
+    traj: Trajectory,
+    z: Float[Array, "T 5"],
+    e: ScalarLike,
+    *,
+    model: LinearStochasticModel | None = None,
+    options: FilterOptions | None = None,
+) -> EstimatorRun:
+    """The LS filter from the thesis prior with offset e (eq (66)) on sensor record z."""
+    model = LinearStochasticModel() if model is None else model
+    u, y = model.signals(traj.inputs[:, 0], traj.inputs[:, 1], z)
+    x0, P0 = ls_initial_state(
+        e, vx0=traj.states[0, 0], omega_f0=traj.states[0, 3], omega_r0=traj.states[0, 4],
+        Rw=model.vehicle.Rw,
+    )  # fmt: skip
+    result = run_filter(model, x0, P0, traj.ts, u, y, options=options)
+    return EstimatorRun(
+        result.outputs, result.outputs_std, result.diverged,
+        jnp.full(traj.ts.shape, jnp.nan), result,
+    )  # fmt: skip
+
+
+def run_nd(
+    traj: Trajectory,
+    z: Float[Array, "T 5"],
+    e: ScalarLike,
+    *,
+    model: NonlinearDeterministicModel | None = None,
+    options: FilterOptions | None = None,
+    suspension_P0: ScalarLike | None = DEFAULT_ND_SUSPENSION_P0,
+) -> EstimatorRun:
+    """The ND filter from the thesis prior with offset e (eq (69)) on sensor record z.
+
+    Defaults are the robust ND settings (`default_nd_model`, `DEFAULT_ND_OPTIONS`,
+    `DEFAULT_ND_SUSPENSION_P0`); `suspension_P0=None` is the thesis' P0 = 1e6 I.
+    """
+    model = default_nd_model() if model is None else model
+    options = DEFAULT_ND_OPTIONS if options is None else options
+    u, y = model.signals(traj.inputs[:, 0], None, z)
+    x0, P0 = nd_initial_state(e, vx0=traj.states[0, 0], suspension_P0=suspension_P0)
+    result = run_filter(model, x0, P0, traj.ts, u, y, options=options)
+    return EstimatorRun(
+        result.outputs[:, :7], result.outputs_std[:, :7], result.diverged,
+        result.outputs[:, 7], result,
+    )  # fmt: skip
+
+
+def run_kinematic(traj: Trajectory, z: Float[Array, "T 5"]) -> EstimatorRun:
+    """The zero-slip kinematic estimator (eq (43)) on sensor record z."""
+    vxy = kinematic_estimate(traj.inputs[:, 0], z[:, 1], z[:, 2], z[:, 0])
+    nan = jnp.full((traj.ts.shape[0], 5), jnp.nan)
+    estimate = jnp.concatenate([vxy, nan], axis=-1)
+    return EstimatorRun(
+        estimate, jnp.full_like(estimate, jnp.nan), jnp.array(False),
+        jnp.full(traj.ts.shape, jnp.nan), None,
+    )  # fmt: skip
+
+
+def truth_of(traj: Trajectory) -> Float[Array, "T 7"]:
+    """The true [vx, vy, r, Fxf, Fyf, Fxr, Fyr] of a trajectory."""
+    return jnp.concatenate([traj.states[:, :3], traj.forces], axis=-1)

@@ -1,0 +1,1 @@
+"""Estimators: the generic EKF core and the LS, ND and kinematic estimators."""

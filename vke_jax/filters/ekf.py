@@ -1,0 +1,453 @@
+"""A car-agnostic continuous-discrete extended Kalman filter core.
+
+A design model (`AbstractDesignModel`) gives the dynamics f(x, u), the measurement h(x, u),
+the process-noise input map L(x, u) and the noise covariances. The core:
+
+- predicts between samples: the state by RK4 on f, the covariance by the discrete
+  propagation P <- Phi P Phi^T + Qd with Phi = I + A h + (A h)^2/2 and
+  Qd = G h + (A G + G A^T) h^2/2, G = L Q L^T (the second-order Taylor/Van Loan
+  discretisation of P_dot = A P + P A^T + L Q L^T), over `substeps` sub-intervals;
+- updates at each sample in Joseph form with Cholesky solves, optionally iterated
+  (Gauss-Newton, the iterated EKF), and keeps P symmetric;
+- skips the missing (NaN) entries of a measurement;
+- flags divergence (a non-finite or non-positive covariance, a non-finite or implausible
+  state) per run, and from then on holds the last good estimate, so one bad run does not
+  turn a batch into NaNs.
+
+A = df/dx and H = dh/dx come from `jax.jacfwd` of the model's own functions. Everything runs in
+one `lax.scan` over the samples, with `jax.checkpoint` on the step so that reverse-mode
+gradients through a long run need memory for the carry only.
+"""
+
+import abc
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._checks import check_covariance, check_finite, is_concrete
+from .._linalg import cho_solve_unrolled, cholesky_unrolled, logdet_from_cholesky, symmetrize
+from .._types import Array, Bool, Float, Int
+
+
+class AbstractDesignModel(eqx.Module):
+    """Interface of a filter's design model: the model the EKF believes in.
+
+    Concrete models hold their parameters as fields (pytree leaves) and implement the
+    abstract methods. Shapes: state (n,), input (p,), measurement (m,), process noise (q,).
+    """
+
+    @property
+    @abc.abstractmethod
+    def state_names(self) -> tuple[str, ...]:
+        """Names of the state entries, length n."""
+
+    @property
+    @abc.abstractmethod
+    def measurement_names(self) -> tuple[str, ...]:
+        """Names of the measured signals, length m."""
+
+    @abc.abstractmethod
+    def dynamics(self, x: Float[Array, " n"], u: Float[Array, " p"]) -> Float[Array, " n"]:
+        """x_dot = f(x, u)."""
+
+    @abc.abstractmethod
+    def measurement(self, x: Float[Array, " n"], u: Float[Array, " p"]) -> Float[Array, " m"]:
+        """z = h(x, u), the noise-free measurement."""
+
+    @abc.abstractmethod
+    def process_noise(self) -> Float[Array, "q q"]:
+        """Q: spectral density of the white process noise w (x_dot = f + L w)."""
+
+    @abc.abstractmethod
+    def measurement_noise(self) -> Float[Array, "m m"]:
+        """R: per-sample covariance of the measurement noise."""
+
+    def input_noise(self) -> Float[Array, "p p"] | None:
+        """Covariance of the noise on *measured* inputs (None: the inputs are exact).
+
+        A measured input (the ND filter's wheel speeds) enters h and f with its sensor noise.
+        The core adds D Sigma_u D^T (D = dh/du) to the innovation covariance and
+        B Sigma_u B^T dt^2 (B = df/du, the input held over dt) to the prediction.
+        """
+        return None
+
+    def noise_input(self, x: Float[Array, " n"], u: Float[Array, " p"]) -> Float[Array, "n q"]:
+        """L = df/dw; the identity unless a model says otherwise."""
+        return jnp.eye(x.shape[0], dtype=x.dtype)
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        """Names of the reported outputs (default: the states)."""
+        return self.state_names
+
+    def outputs(self, x: Float[Array, " n"], u: Float[Array, " p"]) -> Float[Array, " k"]:
+        """Reported quantities y = g(x, u) (default: the state); their std comes from P."""
+        return x
+
+    def is_plausible(self, x: Float[Array, " n"]) -> Bool[Array, ""]:
+        """False where the estimate has left the model's physical range (divergence)."""
+        return jnp.array(True)
+
+
+class FilterOptions(eqx.Module):
+    """Numerical settings of the continuous-discrete EKF (all static configuration).
+
+    Attributes:
+        substeps: prediction sub-steps per sample interval (RK4 state + discrete P).
+        iterations: Gauss-Newton iterations of the measurement update; 1 is the plain EKF
+            update, more is the iterated EKF (robust to a strongly nonlinear h when P is
+            large).
+        splits: sub-updates per sample for the first `split_samples` samples (see `update`);
+            1 is the plain update.
+        split_ratio: growth factor of the sub-updates' information shares.
+        split_samples: how many leading samples use the split update (the rest are plain;
+            the split is what makes a huge prior like P0 = 1e6 I safe, and it is only needed
+            while P is large).
+        full_covariance: also return P at every sample (T, n, n); otherwise its diagonal.
+        checkpoint: `jax.checkpoint` the scan step (reverse mode stores only the carry).
+    """
+
+    substeps: int = eqx.field(static=True, default=1)
+    iterations: int = eqx.field(static=True, default=1)
+    splits: int = eqx.field(static=True, default=1)
+    split_ratio: float = eqx.field(static=True, default=10.0)
+    split_samples: int = eqx.field(static=True, default=0)
+    full_covariance: bool = eqx.field(static=True, default=False)
+    checkpoint: bool = eqx.field(static=True, default=True)
+
+    def __check_init__(self):
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise ValueError(f"substeps must be an int >= 1, got {self.substeps!r}.")
+        if not (isinstance(self.iterations, int) and self.iterations >= 1):
+            raise ValueError(f"iterations must be an int >= 1, got {self.iterations!r}.")
+        if not (isinstance(self.splits, int) and self.splits >= 1):
+            raise ValueError(f"splits must be an int >= 1, got {self.splits!r}.")
+        if not (isinstance(self.split_samples, int) and self.split_samples >= 0):
+            raise ValueError(f"split_samples must be an int >= 0, got {self.split_samples!r}.")
+        if not self.split_ratio > 0:
+            raise ValueError(f"split_ratio must be > 0, got {self.split_ratio!r}.")
+
+
+class FilterResult(eqx.Module):
+    """Per-sample output of one filter run (posterior at each sample time).
+
+    Attributes:
+        ts: (T,) sample times [s].
+        x: (T, n) state estimates.
+        P_diag: (T, n) diagonal of the covariance.
+        P: (T, n, n) covariance, or None unless `full_covariance`.
+        outputs: (T, k) reported quantities (`model.outputs`), e.g. vx, vy, r and forces.
+        outputs_std: (T, k) their standard deviation by linearisation, sqrt(J P J^T).
+        innovation: (T, m) z - h(x_prior) (0 where a measurement is missing).
+        innovation_cov: (T, m, m) S = H P_prior H^T + R.
+        loglik: (T,) log N(innovation; 0, S) over the measured entries.
+        nis: (T,) normalised innovation squared, innovation^T S^-1 innovation.
+        num_measured: (T,) how many entries of z were present.
+        diverged: () whether the run diverged.
+        diverged_index: () first sample where it did, or T when it did not.
+    """
+
+    ts: Float[Array, " T"]
+    x: Float[Array, "T n"]
+    P_diag: Float[Array, "T n"]
+    P: Float[Array, "T n n"] | None
+    outputs: Float[Array, "T k"]
+    outputs_std: Float[Array, "T k"]
+    innovation: Float[Array, "T m"]
+    innovation_cov: Float[Array, "T m m"]
+    loglik: Float[Array, " T"]
+    nis: Float[Array, " T"]
+    num_measured: Int[Array, " T"]
+    diverged: Bool[Array, ""]
+    diverged_index: Int[Array, ""]
+
+
+class _Carry(NamedTuple):
+    x: Array
+    P: Array
+    diverged: Array
+    diverged_index: Array
+
+
+def _rk4(f, x, h):
+    k1 = f(x)
+    k2 = f(x + 0.5 * h * k1)
+    k3 = f(x + 0.5 * h * k2)
+    k4 = f(x + h * k3)
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def predict(
+    model: AbstractDesignModel,
+    x: Float[Array, " n"],
+    P: Float[Array, "n n"],
+    u: Float[Array, " p"],
+    dt: Float[Array, ""],
+    *,
+    substeps: int = 1,
+) -> tuple[Float[Array, " n"], Float[Array, "n n"]]:
+    """Propagate (x, P) over an interval dt [s] with the input u held (zero-order hold).
+
+    Returns:
+        (x, P) at the end of the interval.
+    """
+    n = x.shape[0]
+    eye = jnp.eye(n, dtype=x.dtype)
+    Q = model.process_noise()
+    Sigma_u = model.input_noise()
+    h = dt / substeps
+
+    def f(state):
+        return model.dynamics(state, u)
+
+    def one(carry, _):
+        x, P = carry
+        A = jax.jacfwd(f)(x)
+        L = model.noise_input(x, u)
+        G = L @ Q @ L.T
+        Ah = A * h
+        Phi = eye + Ah + 0.5 * Ah @ Ah
+        AG = A @ G
+        Qd = G * h + 0.5 * h * h * (AG + AG.T)
+        if Sigma_u is not None:
+            B = jax.jacfwd(model.dynamics, argnums=1)(x, u)
+            Qd = Qd + (h * h) * (B @ Sigma_u @ B.T)
+        P = symmetrize(Phi @ P @ Phi.T + Qd)
+        return (_rk4(f, x, h), P), None
+
+    if substeps == 1:
+        (x, P), _ = one((x, P), None)
+    else:
+        (x, P), _ = jax.lax.scan(one, (x, P), None, length=substeps)
+    return x, P
+
+
+class UpdateInfo(NamedTuple):
+    """What the measurement update reports: innovation, S, log-likelihood, NIS, count."""
+
+    innovation: Array
+    innovation_cov: Array
+    loglik: Array
+    nis: Array
+    num_measured: Array
+
+
+def split_weights(splits: int, ratio: float) -> np.ndarray:
+    """Information fractions beta_j (summing to 1) of a split update, growing by `ratio`.
+
+    The first sub-updates carry a tiny share of the measurement's information, so the
+    estimate moves along the nonlinear measurement manifold in small, re-linearised steps
+    (a discrete homotopy from prior to posterior) instead of one long tangent step.
+    """
+    beta = np.asarray(ratio, float) ** np.arange(splits)
+    return beta / beta.sum()
+
+
+def update(
+    model: AbstractDesignModel,
+    x: Float[Array, " n"],
+    P: Float[Array, "n n"],
+    z: Float[Array, " m"],
+    u: Float[Array, " p"],
+    *,
+    iterations: int = 1,
+    splits: int = 1,
+    split_ratio: float = 10.0,
+) -> tuple[Float[Array, " n"], Float[Array, "n n"], UpdateInfo]:
+    """Measurement update at one sample, Joseph form, NaN entries of z skipped.
+
+    With `iterations` > 1 each (sub-)update is iterated (Gauss-Newton on the MAP problem):
+    x_{i+1} = x + K_i (z - h(x_i) - H_i (x - x_i)), K_i from H_i = dh/dx(x_i); P uses the
+    last linearisation. With `splits` > 1 the measurement is assimilated as `splits`
+    sequential sub-updates with covariances R / beta_j (`split_weights`), each re-linearised
+    at the current estimate. For a linear model both options give exactly the plain update.
+
+    Returns:
+        (x_post, P_post, UpdateInfo). The innovation, S, log-likelihood and NIS are those
+        of the prior linearisation (the filter's predictive distribution of z).
+    """
+    n = x.shape[0]
+    eye = jnp.eye(n, dtype=x.dtype)
+    present = jnp.isfinite(z)
+    mask = present.astype(x.dtype)
+    pair = mask[:, None] * mask[None, :]
+    R = model.measurement_noise()
+    # A missing row gets a zero H row, a unit, decoupled S entry and a zero innovation: it
+    # then contributes nothing to the gain, the NIS or the log-likelihood.
+    Sigma_u = model.input_noise()
+    if Sigma_u is not None:
+        D = jax.jacfwd(model.measurement, argnums=1)(x, u)
+        R = R + D @ Sigma_u @ D.T
+    R_eff = R * pair + jnp.diag(1.0 - mask)
+    z_filled = jnp.where(present, z, 0.0)
+
+    def linearise(x_lin):
+        z_lin, H = model.measurement(x_lin, u), jax.jacfwd(model.measurement)(x_lin, u)
+        return (z_filled - z_lin) * mask, H * mask[:, None]
+
+    def gain(P, H, R_sub):
+        S = symmetrize(H @ P @ H.T + R_sub)
+        chol = cholesky_unrolled(S)
+        return S, chol, cho_solve_unrolled(chol, H @ P).T
+
+    y_prior, H_prior = linearise(x)
+    S0, chol0, _ = gain(P, H_prior, R_eff)
+    y, H = y_prior, H_prior
+    for j, beta in enumerate(split_weights(splits, split_ratio)):
+        R_sub = R_eff / beta
+        x_ref = x
+        for i in range(iterations):
+            if i > 0 or j > 0:
+                y, H = linearise(x)
+            _, _, K = gain(P, H, R_sub)
+            x = x_ref + K @ (y - H @ (x_ref - x))
+        IKH = eye - K @ H
+        P = symmetrize(IKH @ P @ IKH.T + K @ R_sub @ K.T)
+
+    y0 = y_prior
+    white = cho_solve_unrolled(chol0, y0[:, None])[:, 0]
+    nis = y0 @ white
+    count = jnp.sum(mask)
+    loglik = -0.5 * (nis + logdet_from_cholesky(chol0) + count * jnp.log(2.0 * jnp.pi))
+    info = UpdateInfo(y0, S0, loglik, nis, jnp.sum(present.astype(jnp.int32)))
+    return x, P, info
+
+
+def _check_run_inputs(model, x0, P0, ts, us, zs) -> None:
+    n, m = len(model.state_names), len(model.measurement_names)
+    shapes = {"x0": np.shape(x0), "P0": np.shape(P0), "ts": np.shape(ts), "us": np.shape(us),
+              "zs": np.shape(zs)}  # fmt: skip
+    if shapes["x0"] != (n,):
+        raise ValueError(f"x0 must have shape ({n},) = {list(model.state_names)}, got "
+                         f"{shapes['x0']}.")  # fmt: skip
+    if shapes["P0"] != (n, n):
+        raise ValueError(f"P0 must have shape ({n}, {n}), got {shapes['P0']}.")
+    if len(shapes["ts"]) != 1 or shapes["ts"][0] < 1:
+        raise ValueError(f"ts must be a 1-D array of sample times, got shape {shapes['ts']}.")
+    T = shapes["ts"][0]
+    if len(shapes["zs"]) != 2 or shapes["zs"] != (T, m):
+        raise ValueError(
+            f"measurements must have shape (T, {m}) = (len(ts), {list(model.measurement_names)})"
+            f" = ({T}, {m}), got {shapes['zs']}."
+        )
+    if len(shapes["us"]) != 2 or shapes["us"][0] != T:
+        raise ValueError(f"inputs must have shape ({T}, p) like ts, got {shapes['us']}.")
+    if is_concrete(ts):
+        t = np.asarray(ts, float)
+        check_finite("ts", t)
+        if T > 1 and np.any(np.diff(t) <= 0):
+            i = int(np.argmax(np.diff(t) <= 0)) + 1
+            raise ValueError(f"ts must be strictly increasing; sample {i} (t = {t[i]}) is not.")
+    check_finite("x0", x0)
+    check_finite("inputs", us, what="Inputs may not be missing; interpolate them first.")
+    check_covariance("P0", P0)
+    check_covariance("Q (process noise)", model.process_noise(), definite=False)
+    check_covariance("R (measurement noise)", model.measurement_noise())
+
+
+def run_filter(
+    model: AbstractDesignModel,
+    x0: Float[Array, " n"],
+    P0: Float[Array, "n n"],
+    ts: Float[Array, " T"],
+    us: Float[Array, "T p"],
+    zs: Float[Array, "T m"],
+    *,
+    options: FilterOptions | None = None,
+) -> FilterResult:
+    """Run the continuous-discrete EKF over one record of samples.
+
+    The first sample is an update of the prior (x0, P0) at ts[0]; the filter then predicts
+    to each next sample time (with the previous sample's input held) and updates there.
+    NaN entries of `zs` are missing measurements and are skipped. Batch with `jax.vmap`.
+
+    Args:
+        model: the design model.
+        x0: (n,) prior mean at ts[0]. P0: (n, n) prior covariance, positive definite.
+        ts: (T,) strictly increasing sample times [s] (need not be uniform).
+        us: (T, p) inputs at the sample times.
+        zs: (T, m) measurements (NaN = missing).
+        options: numerical settings (default `FilterOptions()`).
+
+    Returns:
+        A `FilterResult`.
+
+    Example:
+        >>> result = run_filter(model, x0, P0, ts, us, zs)  # doctest: +SKIP
+        >>> result.x.shape, bool(result.diverged)  # doctest: +SKIP
+    """
+    options = FilterOptions() if options is None else options
+    _check_run_inputs(model, x0, P0, ts, us, zs)
+    ts = jnp.asarray(ts, float)
+    x0 = jnp.asarray(x0, float)
+    P0 = jnp.asarray(P0, float)
+    us = jnp.asarray(us, float)
+    zs = jnp.asarray(zs, float)
+    T = ts.shape[0]
+    dts = jnp.concatenate([jnp.zeros((1,), ts.dtype), jnp.diff(ts)])
+    u_prev = jnp.concatenate([us[:1], us[:-1]], axis=0)
+
+    def make_step(splits):
+        def step(carry: _Carry, inp):
+            index, dt, u_hold, u, z = inp
+            # At the first sample dt = 0 and the prediction is the identity.
+            x_pred, P_pred = predict(model, carry.x, carry.P, u_hold, dt, substeps=options.substeps)
+            x_post, P_post, info = update(
+                model, x_pred, P_pred, z, u, iterations=options.iterations, splits=splits,
+                split_ratio=options.split_ratio,
+            )  # fmt: skip
+            healthy = (
+                jnp.all(jnp.isfinite(x_post))
+                & jnp.all(jnp.isfinite(P_post))
+                & jnp.all(jnp.diagonal(P_post) > 0)
+                & model.is_plausible(x_post)
+            )
+            newly = ~carry.diverged & ~healthy
+            diverged = carry.diverged | ~healthy
+            x_out = jnp.where(diverged, carry.x, x_post)
+            P_out = jnp.where(diverged, carry.P, P_post)
+            y = model.outputs(x_out, u)
+            J = jax.jacfwd(model.outputs)(x_out, u)
+            y_var = jnp.einsum("kn,nm,km->k", J, P_out, J)
+            emitted = (x_out, jnp.diagonal(P_out), P_out if options.full_covariance else None,
+                       y, jnp.sqrt(jnp.maximum(y_var, 0.0)), info)  # fmt: skip
+            new_index = jnp.where(newly, index, carry.diverged_index)
+            return _Carry(x_out, P_out, diverged, new_index), emitted
+
+        return jax.checkpoint(step) if options.checkpoint else step
+
+    carry = _Carry(x0, P0, jnp.array(False), jnp.array(T, dtype=jnp.int32))
+    sequence = (jnp.arange(T, dtype=jnp.int32), dts, u_prev, us, zs)
+    head = min(options.split_samples, T) if options.splits > 1 else 0
+    pieces = []
+    if head:
+        carry, emitted = jax.lax.scan(
+            make_step(options.splits), carry, jax.tree.map(lambda a: a[:head], sequence)
+        )
+        pieces.append(emitted)
+    if head < T:
+        carry, emitted = jax.lax.scan(
+            make_step(1), carry, jax.tree.map(lambda a: a[head:], sequence)
+        )
+        pieces.append(emitted)
+    x, P_diag, P_full, y, y_std, info = jax.tree.map(
+        lambda *parts: jnp.concatenate(parts, axis=0), *pieces
+    )
+    return FilterResult(
+        ts=ts,
+        x=x,
+        P_diag=P_diag,
+        P=P_full,
+        outputs=y,
+        outputs_std=y_std,
+        innovation=info.innovation,
+        innovation_cov=info.innovation_cov,
+        loglik=info.loglik,
+        nis=info.nis,
+        num_measured=info.num_measured,
+        diverged=carry.diverged,
+        diverged_index=carry.diverged_index,
+    )

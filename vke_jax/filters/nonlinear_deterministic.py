@@ -1,0 +1,180 @@
+"""The nonlinear deterministic (ND) design model: 8 states, the Burckhardt tire model inside.
+
+Thesis section 3.2, eqs (55)-(65), initial values eqs (69)-(70). State
+x = [vx, vy, r, z_s, z_s_dot, theta, theta_dot, lambda] (the thesis' eq (56) order) in
+[m/s, m/s, rad/s, m, m/s, rad, rad/s, -]; inputs u2 = [delta, omega_f_meas, omega_r_meas]
+(no brake torque); measurements [r, ax, ay] (the wheel-speed rows carry no information
+once the wheel speeds are inputs). The dynamics are the plant's own body, suspension and
+tire functions (`vke_jax.vehicle`), with lambda_dot = 0: the physics exists once.
+
+Process noise: the thesis uses none (eq (61)). `NonlinearDeterministicModel(q_lambda=...)`
+adds a random walk on lambda (and `Q=` any diagonal/matrix on the other states), which lets
+the filter follow a change of road friction.
+"""
+
+import jax.numpy as jnp
+
+from .._types import Array, Float, ScalarLike
+from ..sensors import DEFAULT_R0, as_covariance
+from ..vehicle.body import (
+    heave_pitch_accelerations,
+    normal_loads,
+    planar_accelerations,
+    suspension_forces,
+)
+from ..vehicle.params import BurckhardtParams, VehicleParams
+from ..vehicle.tire import tire_forces
+from .ekf import AbstractDesignModel
+
+ND_STATE_NAMES = ("vx", "vy", "r", "z_s", "z_s_dot", "theta", "theta_dot", "lam")
+ESTIMATE_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr", "lam")
+ND_MEASURED = (0, 3, 4)  # rows r, ax, ay of the 5-sensor vector z
+THESIS_P0 = 1e6
+THESIS_LAMBDA0 = 1.1
+
+
+class NonlinearDeterministicModel(AbstractDesignModel):
+    """The thesis' ND design model (8 states) with an optional process noise.
+
+    Attributes:
+        vehicle, tire: the parameters the filter believes (default: the true ones).
+        Q: (8, 8) process-noise spectral density (thesis: 0).
+        R: (3, 3) per-sample covariance of [r, ax, ay] (thesis: diag(1e-5, .01, .01)).
+
+    Args:
+        q_lambda: shortcut for Q[7, 7], the random-walk intensity of lambda [1/s].
+
+    Example:
+        >>> model = NonlinearDeterministicModel(q_lambda=1e-3)
+        >>> x0, P0 = nd_initial_state(0.1)
+    """
+
+    vehicle: VehicleParams
+    tire: BurckhardtParams
+    Q: Float[Array, "8 8"]
+    R: Float[Array, "3 3"]
+    wheel_speed_noise: Float[Array, "2 2"] | None
+
+    def __init__(
+        self,
+        vehicle: VehicleParams | None = None,
+        tire: BurckhardtParams | None = None,
+        *,
+        Q=0.0,
+        q_lambda: ScalarLike | None = None,
+        R=tuple(DEFAULT_R0[i] for i in ND_MEASURED),
+        wheel_speed_noise=DEFAULT_R0[1:3],
+    ):
+        self.vehicle = VehicleParams() if vehicle is None else vehicle
+        self.tire = BurckhardtParams() if tire is None else tire
+        Q = jnp.asarray(Q, float)
+        Q = Q * jnp.eye(8) if Q.ndim == 0 else as_covariance(Q, 8, "Q", definite=False)
+        if q_lambda is not None:
+            Q = Q.at[7, 7].set(q_lambda)
+        self.Q = as_covariance(Q, 8, "Q", definite=False)
+        self.R = as_covariance(R, 3, "R")
+        self.wheel_speed_noise = (
+            None
+            if wheel_speed_noise is None
+            else as_covariance(wheel_speed_noise, 2, "wheel_speed_noise", definite=False)
+        )
+
+    @property
+    def state_names(self):
+        return ND_STATE_NAMES
+
+    @property
+    def measurement_names(self):
+        return ("r", "ax", "ay")
+
+    @property
+    def output_names(self):
+        return ESTIMATE_NAMES
+
+    def _terms(self, x, u):
+        vx, vy, r, zs, zs_dot, theta, theta_dot, lam = x
+        delta, omega_f, omega_r = u[0], u[1], u[2]
+        Sf, Sr = suspension_forces(zs, theta, zs_dot, theta_dot, self.vehicle)
+        Fzf, Fzr = normal_loads(Sf, Sr, self.vehicle)
+        forces = tire_forces(
+            vx, vy, r, omega_f, omega_r, delta, Fzf, Fzr, lam, self.vehicle, self.tire
+        )
+        return Sf, Sr, forces
+
+    def dynamics(self, x, u):
+        Sf, Sr, forces = self._terms(x, u)
+        vx_dot, vy_dot, r_dot, _, _ = planar_accelerations(
+            x[0], x[1], x[2], u[0], forces, self.vehicle
+        )
+        zs_ddot, theta_ddot = heave_pitch_accelerations(Sf, Sr, u[0], forces, self.vehicle)
+        return jnp.stack(
+            [vx_dot, vy_dot, r_dot, x[4], zs_ddot, x[6], theta_ddot, jnp.zeros_like(x[7])]
+        )
+
+    def measurement(self, x, u):
+        _, _, forces = self._terms(x, u)
+        _, _, _, ax, ay = planar_accelerations(x[0], x[1], x[2], u[0], forces, self.vehicle)
+        return jnp.stack([x[2], ax, ay])
+
+    def process_noise(self):
+        return self.Q
+
+    def measurement_noise(self):
+        return self.R
+
+    def input_noise(self):
+        if self.wheel_speed_noise is None:
+            return None
+        # u2 = [delta, omega_f, omega_r]: the steer angle is taken as exact.
+        return jnp.zeros((3, 3)).at[1:, 1:].set(self.wheel_speed_noise)
+
+    def outputs(self, x, u):
+        _, _, forces = self._terms(x, u)
+        return jnp.stack([x[0], x[1], x[2], *forces, x[7]])
+
+    def is_plausible(self, x):
+        # Far outside these the tire model is evaluated where it means nothing (negative
+        # normal loads, a car faster than 1 km/s, friction 100x the road's).
+        return (
+            (x[0] > 0.0)
+            & (x[0] < 1e3)
+            & (jnp.abs(x[1]) < 1e3)
+            & (jnp.abs(x[3]) < 10.0)
+            & (jnp.abs(x[5]) < 10.0)
+            & (jnp.abs(x[7]) < 100.0)
+        )
+
+    def signals(
+        self, delta: Float[Array, " T"], Tb: Float[Array, " T"] | None, z: Float[Array, "T 5"]
+    ) -> tuple[Float[Array, "T 3"], Float[Array, "T 3"]]:
+        """Filter inputs u2 = [delta, omega_f_meas, omega_r_meas] and measurements
+        [r, ax, ay] from the 5-sensor record z; Tb is not used."""
+        z = jnp.asarray(z, float)
+        u = jnp.stack([jnp.asarray(delta, float), z[:, 1], z[:, 2]], -1)
+        return u, z[:, jnp.array(ND_MEASURED)]
+
+
+def nd_initial_state(
+    e: ScalarLike,
+    *,
+    vx0: ScalarLike = 25.0,
+    lam0: ScalarLike = THESIS_LAMBDA0,
+    P0: ScalarLike = THESIS_P0,
+    suspension_P0: ScalarLike | None = None,
+) -> tuple[Float[Array, " 8"], Float[Array, "8 8"]]:
+    """The thesis' ND prior, eq (69): x0 = [vx0 - e, e, e, 0, 0, 0, 0, 1.1], P0 = 1e6 I(8).
+
+    Args:
+        e: initial-state offset. vx0: true initial speed [m/s]. lam0: initial lambda.
+        P0: prior variance of vx, vy, r, lambda (and of all states unless
+            `suspension_P0` is given) [SI units squared].
+        suspension_P0: prior variance of z_s, z_s_dot, theta, theta_dot [m^2, m^2/s^2,
+            rad^2, rad^2/s^2]; None uses P0 (the thesis).
+
+    Returns:
+        (x0 (8,), P0 (8, 8)).
+    """
+    x0 = jnp.stack([jnp.asarray(v, float) for v in (vx0 - e, e, e, 0.0, 0.0, 0.0, 0.0, lam0)])
+    big = jnp.asarray(P0, float)
+    sus = big if suspension_P0 is None else jnp.asarray(suspension_P0, float)
+    return x0, jnp.diag(jnp.stack([big, big, big, sus, sus, sus, sus, big]))
