@@ -8,6 +8,29 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+from .estimators import (  # noqa: E402
+    DEFAULT_ND_OPTIONS,
+    ESTIMATE_NAMES,
+    default_nd_model,
+    run_kinematic,
+    run_ls,
+    run_nd,
+    truth_of,
+)
+from .filters.ekf import (  # noqa: E402
+    AbstractDesignModel,
+    FilterOptions,
+    FilterResult,
+    predict,
+    run_filter,
+    update,
+)
+from .filters.kinematic import kinematic_estimate  # noqa: E402
+from .filters.linear_stochastic import LinearStochasticModel, ls_initial_state  # noqa: E402
+from .filters.nonlinear_deterministic import (  # noqa: E402
+    NonlinearDeterministicModel,
+    nd_initial_state,
+)
 from .maneuvers import (  # noqa: E402
     MANEUVERS,
     AbstractManeuver,
@@ -18,6 +41,7 @@ from .maneuvers import (  # noqa: E402
     TabulatedManeuver,
     ThesisManeuver,
 )
+from .reproduction import reproduce, summarize  # noqa: E402
 from .sensors import DEFAULT_R0, SENSOR_NAMES, sample_sensors, true_measurements  # noqa: E402
 from .vehicle.params import ROAD_SURFACES, BurckhardtParams, VehicleParams  # noqa: E402
 from .vehicle.plant import (  # noqa: E402
@@ -35,3 +59,55 @@ from .vehicle.plant import (  # noqa: E402
 from .vehicle.tire import axle_slip, burckhardt_mu, burckhardt_mu_over_s, tire_forces  # noqa: E402
 
 __version__ = "0.1.0"
+
+__all__ = [
+    "AbstractDesignModel",
+    "AbstractManeuver",
+    "BurckhardtParams",
+    "DEFAULT_ND_OPTIONS",
+    "DEFAULT_R0",
+    "ESTIMATE_NAMES",
+    "FORCE_NAMES",
+    "FilterOptions",
+    "FilterResult",
+    "FrictionRamp",
+    "FrictionStep",
+    "LinearStochasticModel",
+    "MANEUVERS",
+    "MIN_SPEED",
+    "NonlinearDeterministicModel",
+    "PlantOutputs",
+    "ROAD_SURFACES",
+    "SENSOR_NAMES",
+    "STATE_NAMES",
+    "SineWithDwell",
+    "SolverStats",
+    "StepSteer",
+    "TabulatedManeuver",
+    "ThesisManeuver",
+    "Trajectory",
+    "VehicleParams",
+    "axle_slip",
+    "burckhardt_mu",
+    "burckhardt_mu_over_s",
+    "default_nd_model",
+    "initial_state",
+    "kinematic_estimate",
+    "ls_initial_state",
+    "nd_initial_state",
+    "plant_dynamics",
+    "predict",
+    "reproduce",
+    "run_filter",
+    "run_kinematic",
+    "run_ls",
+    "run_nd",
+    "sample_sensors",
+    "sample_times",
+    "simulate",
+    "summarize",
+    "tire_forces",
+    "true_measurements",
+    "truth_of",
+    "update",
+]

@@ -89,10 +89,11 @@ def claims(rows) -> list[str]:
         else:
             claim = f"*at e = {e:g}, ND tracks everything better than LS*"
             agree = not worse
+        verdict = "agrees" if agree else "partly disagrees"
         out.append(
-            f"- {claim}: {'agrees' if agree else 'partly disagrees'}. ND better (ND vs LS "
-            f"RMSE): {', '.join(better) or 'nothing'}; ND not better: {', '.join(worse) or 'nothing'}."
-        )  # fmt: skip
+            f"- {claim}: {verdict}. ND better (ND vs LS RMSE): {', '.join(better) or 'nothing'};"
+            f" ND not better: {', '.join(worse) or 'nothing'}."
+        )
     return out
 
 
