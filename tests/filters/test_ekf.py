@@ -9,6 +9,7 @@ linear model the EKF is exactly this filter, so the two agree to round-off.
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import jaxtyping
 import numpy as np
 import pytest
 
@@ -277,6 +278,15 @@ def test_divergence_is_flagged_and_does_not_poison_a_batch():
     assert tree_allclose(jax.tree.map(lambda a: a[0], out), healthy)
 
 
+@pytest.fixture
+def without_jaxtyping():
+    """The shape checks as a user meets them: the test suite's runtime type checker (which
+    catches a length mismatch first, with its own message) switched off."""
+    jaxtyping.config.update("jaxtyping_disable", True)
+    yield
+    jaxtyping.config.update("jaxtyping_disable", False)
+
+
 class TestInputErrors:
     def run(self, model=None, x0=X0, P0=P0, data=None):
         ts, us, zs = make_data(T=8) if data is None else data
@@ -287,19 +297,26 @@ class TestInputErrors:
         with pytest.raises(ValueError, match=r"measurements must have shape \(T, 2\)"):
             self.run(data=(ts, us, np.concatenate([zs, zs[:, :1]], axis=1)))
 
-    def test_wrong_measurement_length(self):
+    def test_wrong_measurement_length(self, without_jaxtyping):
         ts, us, zs = make_data(T=8)
-        with pytest.raises((ValueError, TypeError), match=r"measurements must have shape"):
+        with pytest.raises(ValueError, match=r"measurements must have shape .* = \(8, 2\), got"):
             self.run(data=(ts, us, zs[:-1]))
 
-    def test_wrong_input_length(self):
+    def test_wrong_measurement_length_under_the_type_checker(self):
         ts, us, zs = make_data(T=8)
-        with pytest.raises((ValueError, TypeError), match=r"inputs must have shape \(8, p\)"):
+        with pytest.raises((ValueError, TypeError), match="zs"):
+            self.run(data=(ts, us, zs[:-1]))
+
+    def test_wrong_input_length(self, without_jaxtyping):
+        ts, us, zs = make_data(T=8)
+        with pytest.raises(ValueError, match=r"inputs must have shape \(8, p\) like ts"):
             self.run(data=(ts, us[:-1], zs))
 
-    def test_wrong_state_shape(self):
-        with pytest.raises((ValueError, TypeError), match=r"x0 must have shape \(3,\)"):
+    def test_wrong_state_shape(self, without_jaxtyping):
+        with pytest.raises(ValueError, match=r"x0 must have shape \(3,\)"):
             self.run(x0=np.zeros(4))
+        with pytest.raises(ValueError, match=r"P0 must have shape \(3, 3\)"):
+            self.run(P0=np.eye(4))
 
     def test_nan_in_inputs(self):
         ts, us, zs = make_data(T=8)

@@ -29,7 +29,7 @@ import numpy as np
 
 from .._checks import check_covariance, check_finite, is_concrete
 from .._linalg import cho_solve_unrolled, cholesky_unrolled, logdet_from_cholesky, symmetrize
-from .._types import Array, Bool, Float, Int
+from .._types import Array, ArrayLike, Bool, Float, Int
 
 
 class AbstractDesignModel(eqx.Module):
@@ -214,7 +214,9 @@ def predict(
         Qd = G * h + 0.5 * h * h * (AG + AG.T)
         if Sigma_u is not None:
             B = jax.jacfwd(model.dynamics, argnums=1)(x, u)
-            Qd = Qd + (h * h) * (B @ Sigma_u @ B.T)
+            # The held input's noise is one draw per sample: over the substeps the terms
+            # add up to B Sigma_u B^T dt^2.
+            Qd = Qd + (h * dt) * (B @ Sigma_u @ B.T)
         P = symmetrize(Phi @ P @ Phi.T + Qd)
         return (_rk4(f, x, h), P), None
 
@@ -350,11 +352,11 @@ def _check_run_inputs(model, x0, P0, ts, us, zs) -> None:
 
 def run_filter(
     model: AbstractDesignModel,
-    x0: Float[Array, " n"],
-    P0: Float[Array, "n n"],
-    ts: Float[Array, " T"],
-    us: Float[Array, "T p"],
-    zs: Float[Array, "T m"],
+    x0: Float[ArrayLike, " n"],
+    P0: Float[ArrayLike, "n n"],
+    ts: Float[ArrayLike, " T"],
+    us: Float[ArrayLike, "T p"],
+    zs: Float[ArrayLike, "T m"],
     *,
     options: FilterOptions | None = None,
 ) -> FilterResult:

@@ -1,0 +1,211 @@
+"""The LS, ND and kinematic estimators: Jacobians, signals, the ND model at the truth,
+eq (43), and the ND filter's convergence in its prediction sub-step."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import tree_allclose
+
+from vke_jax import BurckhardtParams, ThesisManeuver, VehicleParams, simulate
+from vke_jax.estimators import (
+    DEFAULT_ND_OPTIONS,
+    DEFAULT_ND_SUSPENSION_P0,
+    default_nd_model,
+    run_kinematic,
+)
+from vke_jax.filters.ekf import FilterOptions, run_filter
+from vke_jax.filters.kinematic import kinematic_estimate
+from vke_jax.filters.linear_stochastic import LinearStochasticModel
+from vke_jax.filters.nonlinear_deterministic import NonlinearDeterministicModel, nd_initial_state
+from vke_jax.metrics import rmse, window_mask
+from vke_jax.sensors import sample_sensors, true_measurements
+
+RATE = 1000.0
+DURATION = 1.0
+PROBE = 500  # t = 0.5 s: braking in the turn, slipping wheels, friction still 1
+OFFSET = 0.5
+
+
+@pytest.fixture(scope="module")
+def traj():
+    return simulate(VehicleParams(), BurckhardtParams(), ThesisManeuver(), rate=RATE,
+                    duration=DURATION)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def z(traj):
+    return sample_sensors(traj, key=jax.random.key(0))
+
+
+def nd_true_state(traj, k):
+    s = traj.states[k]
+    return jnp.stack([s[0], s[1], s[2], s[5], s[7], s[6], s[8], traj.lam[k]])
+
+
+def ls_true_state(traj, k):
+    s, F = traj.states[k], traj.forces[k]
+    # Force derivatives by finite differences of the true forces (any realistic values do).
+    dF = (traj.forces[k + 1] - traj.forces[k - 1]) * RATE / 2
+    chains = [v for i in range(4) for v in (F[i], dF[i], 0.1 * dF[i])]
+    return jnp.concatenate([s[:5], jnp.stack(chains)])
+
+
+def central_difference(f, x, rel=1e-6):
+    """(len f, len x) Jacobian by central differences, step relative to |x_i|."""
+    x = np.asarray(x, float)
+    cols = []
+    for i in range(x.size):
+        h = rel * max(1.0, abs(x[i]))
+        e = np.zeros_like(x)
+        e[i] = h
+        cols.append((np.asarray(f(jnp.asarray(x + e))) - np.asarray(f(jnp.asarray(x - e)))) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
+def assert_jacobian_matches(f, x):
+    exact = np.asarray(jax.jacfwd(f)(x))
+    approx = central_difference(f, x)
+    scale = np.abs(exact).max(axis=1, keepdims=True) + 1e-12  # per output row
+    assert np.all(np.isfinite(exact))
+    np.testing.assert_array_less(np.abs(exact - approx), 1e-6 * scale + 1e-9)
+
+
+def probe(traj):
+    s, u = traj.states[PROBE], traj.inputs[PROBE]
+    assert float(u[1]) > 0 and float(u[0]) > 0  # braking and steering
+    assert abs(float(s[3]) * 0.33 - float(s[0])) > 0.1  # the front wheel slips
+    return s, u
+
+
+class TestJacobians:
+    def test_nd_dynamics_and_measurement(self, traj):
+        s, u1 = probe(traj)
+        model = NonlinearDeterministicModel()
+        x = nd_true_state(traj, PROBE)
+        u = jnp.stack([u1[0], s[3], s[4]])
+        for fn in (model.dynamics, model.measurement):
+            assert_jacobian_matches(lambda x, fn=fn: fn(x, u), x)
+            assert_jacobian_matches(lambda u, fn=fn: fn(x, u), u)
+
+    def test_ls_dynamics_and_measurement(self, traj):
+        _, u = probe(traj)
+        model = LinearStochasticModel()
+        x = ls_true_state(traj, PROBE)
+        for fn in (model.dynamics, model.measurement):
+            assert_jacobian_matches(lambda x, fn=fn: fn(x, u), x)
+            assert_jacobian_matches(lambda u, fn=fn: fn(x, u), u)
+
+
+def test_ls_needs_brake_torque(traj, z):
+    with pytest.raises(ValueError, match="the LS filter needs the brake torque Tb"):
+        LinearStochasticModel().signals(traj.inputs[:, 0], None, z)
+
+
+def test_nd_signals_need_no_brake_torque(traj, z):
+    u, y = NonlinearDeterministicModel().signals(traj.inputs[:, 0], None, z)
+    assert tree_allclose(u, jnp.stack([traj.inputs[:, 0], z[:, 1], z[:, 2]], -1))
+    assert tree_allclose(y, z[:, jnp.array([0, 3, 4])])
+
+
+def test_models_at_the_truth_reproduce_the_plant(traj):
+    """Noise-free: h at the true state and inputs is the plant's [r, ax, ay] (ND, LS), and
+    the ND dynamics give the plant's body accelerations (the physics exists once)."""
+    clean = true_measurements(traj)
+    nd, ls = NonlinearDeterministicModel(), LinearStochasticModel()
+    for k in (1, PROBE, 900):
+        s = traj.states[k]
+        u_nd = jnp.stack([traj.inputs[k, 0], s[3], s[4]])
+        x_nd = nd_true_state(traj, k)
+        assert tree_allclose(nd.measurement(x_nd, u_nd), clean[k, jnp.array([0, 3, 4])],
+                             rtol=1e-9, atol=1e-9)  # fmt: skip
+        assert tree_allclose(ls.measurement(ls_true_state(traj, k), traj.inputs[k]), clean[k],
+                             rtol=1e-9, atol=1e-9)  # fmt: skip
+        # vx_dot - r vy = ax: the ND dynamics' vx_dot against the plant's ax.
+        f = nd.dynamics(x_nd, u_nd)
+        assert tree_allclose(f[0] - s[2] * s[1], clean[k, 3], rtol=1e-9, atol=1e-9)
+
+
+# One compiled ND program (default model and options) for the true-start and offset runs.
+@pytest.fixture(scope="module")
+def nd_runner(traj):
+    model = default_nd_model()
+
+    def make(options):
+        @jax.jit
+        def run(x0, P0, z):
+            u, y = model.signals(traj.inputs[:, 0], None, z)
+            return run_filter(model, x0, P0, traj.ts, u, y, options=options)
+
+        return run
+
+    return {1: make(DEFAULT_ND_OPTIONS), 2: make(eqx_replace_substeps(DEFAULT_ND_OPTIONS, 2))}
+
+
+def eqx_replace_substeps(options, substeps):
+    return FilterOptions(
+        substeps=substeps, iterations=options.iterations, splits=options.splits,
+        split_ratio=options.split_ratio, split_samples=options.split_samples,
+    )  # fmt: skip
+
+
+def test_nd_at_the_true_state_has_innovations_like_the_noise(traj, z, nd_runner):
+    x0 = nd_true_state(traj, 0)
+    result = nd_runner[1](x0, 1e-8 * jnp.eye(8), z)
+    assert not bool(result.diverged)
+    before_drop = np.asarray(traj.ts) < 0.6
+    nu = np.asarray(result.innovation)[before_drop]
+    S = np.asarray(result.innovation_cov)[before_drop]
+    # Innovations are zero-mean and as large as the filter says (chi-square(3) NIS, mean 3).
+    nis = np.asarray(result.nis)[before_drop]
+    assert 2.5 < nis.mean() < 3.5, nis.mean()
+    sd = np.sqrt(np.diagonal(S, 0, 1, 2))
+    np.testing.assert_array_less(np.abs((nu / sd).mean(axis=0)), 0.15)
+    np.testing.assert_allclose((nu / sd).std(axis=0), 1.0, rtol=0.15)
+    # The yaw-rate innovation is the sensor's noise (R = 1e-5): its std is ~3.2e-3 rad/s.
+    np.testing.assert_allclose(nu[:, 0].std(), math.sqrt(1e-5), rtol=0.15)
+
+
+def test_nd_converges_in_the_prediction_substep(traj, z, nd_runner):
+    x0, P0 = nd_initial_state(OFFSET, vx0=traj.states[0, 0], suspension_P0=DEFAULT_ND_SUSPENSION_P0)
+    mask = window_mask(traj.ts, (0.5, DURATION))
+    truth = traj.states[:, :3]
+    errors = {}
+    for substeps, run in nd_runner.items():
+        result = run(x0, P0, z)
+        assert not bool(result.diverged)
+        errors[substeps] = np.asarray(rmse(result.x[:, :3], truth, mask))
+    vx1, vx2 = errors[1][0], errors[2][0]
+    assert abs(vx2 - vx1) < max(0.1 * vx1, 0.01), (vx1, vx2)
+    assert abs(errors[2][1] - errors[1][1]) < max(0.1 * errors[1][1], 0.01), errors
+
+
+class TestKinematic:
+    def test_equals_eq_43_on_a_hand_computed_input(self):
+        delta = jnp.array([0.0, 0.1, -0.05])
+        wf = jnp.array([75.0, 70.0, 60.0])
+        wr = jnp.array([76.0, 72.0, 61.5])
+        r = jnp.array([0.0, 0.2, -0.3])
+        out = np.asarray(kinematic_estimate(delta, wf, wr, r))
+        Rw, Lf, Lr = 0.33, 1.0, 1.45
+        expected = [
+            [Rw * (w_f * math.cos(d) + w_r) / 2, (Rw * w_f * math.sin(d) - Lf * y + Lr * y) / 2]
+            for d, w_f, w_r, y in zip([0.0, 0.1, -0.05], [75.0, 70.0, 60.0], [76.0, 72.0, 61.5],
+                                      [0.0, 0.2, -0.3], strict=True)
+        ]  # fmt: skip
+        np.testing.assert_allclose(out, expected, rtol=1e-15, atol=1e-15)
+        # By hand: row 0 is Rw (75 + 76)/2 = 24.915 m/s, 0 m/s.
+        assert out[0, 0] == pytest.approx(24.915, abs=1e-12) and out[0, 1] == 0.0
+        # Row 1: vy = (0.33 * 70 * sin 0.1 + 0.45 * 0.2)/2 = 0.0
+        assert out[1, 1] == pytest.approx((23.1 * 0.09983341664682815 + 0.09) / 2, abs=1e-12)
+
+    def test_run_kinematic_reports_only_vx_vy(self, traj, z):
+        run = run_kinematic(traj, z)
+        est = np.asarray(run.estimate)
+        assert est.shape == (traj.ts.shape[0], 7)
+        assert np.all(np.isfinite(est[:, :2])) and np.all(np.isnan(est[:, 2:]))
+        expected = kinematic_estimate(traj.inputs[:, 0], z[:, 1], z[:, 2], z[:, 0])
+        assert tree_allclose(run.estimate[:, :2], expected)
+        assert not bool(run.diverged)
