@@ -105,9 +105,8 @@ def fraction_inside(values: np.ndarray, bounds: tuple[float, float]) -> float:
 def _settling_index(inside: Bool[Array, " T"]) -> Array:
     """Smallest k with inside[k:] all True (T when the last sample is outside)."""
     T = inside.shape[0]
-    # suffix_all[k] = all(inside[k:]).
-    suffix_all = jnp.flip(jnp.cumprod(jnp.flip(inside.astype(jnp.int32)))) > 0
-    return jnp.where(jnp.any(suffix_all), jnp.argmax(suffix_all), T)
+    # One past the last sample outside (0 when none is): a single max-reduction.
+    return jnp.max(jnp.where(inside, -1, jnp.arange(T))) + 1
 
 
 def time_to_converge(

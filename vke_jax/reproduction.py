@@ -76,6 +76,16 @@ def _estimate_all(traj, e, key, ls_model, nd_model, nd_thesis):
     return {name: (r.estimate, r.std, r.lam, r.diverged) for name, r in runs.items()}
 
 
+# Module-level, with the models as arguments: a second `reproduce` of the same sizes reuses
+# the compiled program (a jit of a closure made inside `reproduce` recompiled on every call).
+@eqx.filter_jit
+def _program(traj, e, keys, ls_model, nd_model, nd_thesis):
+    per_seed = jax.vmap(_estimate_all, in_axes=(None, None, 0, None, None, None))
+    return jax.vmap(per_seed, in_axes=(None, 0, None, None, None, None))(
+        traj, e, keys, ls_model, nd_model, nd_thesis
+    )
+
+
 def reproduce(
     *,
     seeds: int = 8,
@@ -114,16 +124,9 @@ def reproduce(
     e = jnp.asarray(offsets, float)
     keys = jax.vmap(jax.random.key)(jnp.arange(seeds))
 
-    @jax.jit
-    def program(traj, e, keys):
-        per_seed = jax.vmap(_estimate_all, in_axes=(None, None, 0, None, None, None))
-        return jax.vmap(per_seed, in_axes=(None, 0, None, None, None, None))(
-            traj, e, keys, ls_model, nd_model, nd_thesis
-        )
-
     say(f"compiling and running {len(offsets)} offsets x {seeds} seeds x "
         f"{len(ESTIMATORS)} estimators (one program)")  # fmt: skip
-    out = jax.block_until_ready(program(traj, e, keys))
+    out = jax.block_until_ready(_program(traj, e, keys, ls_model, nd_model, nd_thesis))
     return Reproduction(
         traj=traj,
         offsets=e,

@@ -12,10 +12,10 @@ import jax.numpy as jnp
 import jaxtyping
 import numpy as np
 import pytest
+from helpers import tree_allclose
+from jax.test_util import check_grads
 
 from vke_jax.filters.ekf import AbstractDesignModel, FilterOptions, run_filter, update
-
-from helpers import tree_allclose
 
 TOL = 1e-9
 
@@ -221,13 +221,15 @@ def test_missing_entries_are_skipped(model):
 
 def test_first_sample_is_an_update_without_prediction(model, data, plain):
     ts, us, zs = data
-    x1, P1, info = update(model, jnp.asarray(X0), jnp.asarray(P0), jnp.asarray(zs[0]),
-                          jnp.asarray(us[0]))  # fmt: skip
+    x1, P1, _ = jax.jit(update)(model, jnp.asarray(X0), jnp.asarray(P0), jnp.asarray(zs[0]),
+                                jnp.asarray(us[0]))  # fmt: skip
     assert tree_allclose(plain.x[0], x1, rtol=TOL, atol=TOL)
     assert tree_allclose(plain.P[0], P1, rtol=TOL, atol=TOL)
     assert tree_allclose(plain.innovation[0], zs[0] - model.measurement(X0, us[0]))
     # The prior is taken at ts[0], whatever ts[0] is (a time-invariant model: shift-invariant).
-    shifted = run_filter(model, X0, P0, ts + 7.0, us, zs, options=FilterOptions(full_covariance=True))
+    shifted = run_filter(
+        model, X0, P0, ts + 7.0, us, zs, options=FilterOptions(full_covariance=True)
+    )
     assert tree_allclose(shifted.x, plain.x, rtol=TOL, atol=TOL)
     assert tree_allclose(shifted.P, plain.P, rtol=TOL, atol=TOL)
 
@@ -249,10 +251,14 @@ def test_split_and_iterated_updates_equal_the_plain_update(model, data, plain, o
 def test_vmap_over_seeds_equals_a_loop(model):
     ts, us, _ = make_data()
     zs = np.stack([make_data(seed=10 + s)[2] for s in range(3)])
-    batched = jax.vmap(lambda z: run_filter(model, X0, P0, ts, us, z))(jnp.asarray(zs))
+
+    def one(z):
+        return run_filter(model, X0, P0, ts, us, z)
+
+    batched = jax.jit(jax.vmap(one))(jnp.asarray(zs))
+    single = jax.jit(one)
     for s in range(3):
-        one = run_filter(model, X0, P0, ts, us, zs[s])
-        assert tree_allclose(jax.tree.map(lambda a, s=s: a[s], batched), one)
+        assert tree_allclose(jax.tree.map(lambda a, s=s: a[s], batched), single(zs[s]))
 
 
 def test_jit_equals_eager(model, data, plain):
@@ -370,6 +376,13 @@ class TestInputErrors:
             FilterOptions(splits=0)
 
 
-def test_model_is_a_pytree(model):
-    # Parameters are leaves: a model can be vmapped/differentiated like any pytree.
-    assert len(eqx.filter(model, eqx.is_array).A.shape) == 2
+def test_loglik_gradient_agrees_with_finite_differences(model):
+    """Reverse mode through the checkpointed scan: d(total log-likelihood)/d(Q, R, x0)."""
+    ts, us, zs = make_data(T=20)
+
+    def total_loglik(q_scale, r_scale, x0):
+        m = eqx.tree_at(lambda m: (m.Q, m.R), model, (model.Q * q_scale, model.R * r_scale))
+        return jnp.sum(run_filter(m, x0, P0, ts, us, zs).loglik)
+
+    args = (jnp.asarray(1.0), jnp.asarray(1.0), jnp.asarray(X0))
+    check_grads(jax.jit(total_loglik), args, order=1, modes=("rev",), eps=1e-6)

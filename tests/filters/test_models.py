@@ -1,6 +1,7 @@
 """The LS, ND and kinematic estimators: Jacobians, signals, the ND model at the truth,
 eq (43), and the ND filter's convergence in its prediction sub-step."""
 
+import dataclasses
 import math
 
 import jax
@@ -16,7 +17,7 @@ from vke_jax.estimators import (
     default_nd_model,
     run_kinematic,
 )
-from vke_jax.filters.ekf import FilterOptions, run_filter
+from vke_jax.filters.ekf import run_filter
 from vke_jax.filters.kinematic import kinematic_estimate
 from vke_jax.filters.linear_stochastic import LinearStochasticModel
 from vke_jax.filters.nonlinear_deterministic import NonlinearDeterministicModel, nd_initial_state
@@ -61,16 +62,21 @@ def central_difference(f, x, rel=1e-6):
         h = rel * max(1.0, abs(x[i]))
         e = np.zeros_like(x)
         e[i] = h
-        cols.append((np.asarray(f(jnp.asarray(x + e))) - np.asarray(f(jnp.asarray(x - e)))) / (2 * h))
+        cols.append(
+            (np.asarray(f(jnp.asarray(x + e))) - np.asarray(f(jnp.asarray(x - e)))) / (2 * h)
+        )
     return np.stack(cols, axis=-1)
 
 
 def assert_jacobian_matches(f, x):
-    exact = np.asarray(jax.jacfwd(f)(x))
+    f = jax.jit(f)
+    exact = np.asarray(jax.jit(jax.jacfwd(f))(x))
     approx = central_difference(f, x)
     scale = np.abs(exact).max(axis=1, keepdims=True) + 1e-12  # per output row
     assert np.all(np.isfinite(exact))
-    np.testing.assert_array_less(np.abs(exact - approx), 1e-6 * scale + 1e-9)
+    # Central differences at a relative step 1e-6 are good to ~1e-9 of each row's scale.
+    worst = float(np.max(np.abs(exact - approx) / scale))
+    assert worst < 1e-6, worst
 
 
 def probe(traj):
@@ -141,14 +147,10 @@ def nd_runner(traj):
 
         return run
 
-    return {1: make(DEFAULT_ND_OPTIONS), 2: make(eqx_replace_substeps(DEFAULT_ND_OPTIONS, 2))}
-
-
-def eqx_replace_substeps(options, substeps):
-    return FilterOptions(
-        substeps=substeps, iterations=options.iterations, splits=options.splits,
-        split_ratio=options.split_ratio, split_samples=options.split_samples,
-    )  # fmt: skip
+    return {
+        1: make(DEFAULT_ND_OPTIONS),
+        2: make(dataclasses.replace(DEFAULT_ND_OPTIONS, substeps=2)),
+    }
 
 
 def test_nd_at_the_true_state_has_innovations_like_the_noise(traj, z, nd_runner):
@@ -198,7 +200,7 @@ class TestKinematic:
         np.testing.assert_allclose(out, expected, rtol=1e-15, atol=1e-15)
         # By hand: row 0 is Rw (75 + 76)/2 = 24.915 m/s, 0 m/s.
         assert out[0, 0] == pytest.approx(24.915, abs=1e-12) and out[0, 1] == 0.0
-        # Row 1: vy = (0.33 * 70 * sin 0.1 + 0.45 * 0.2)/2 = 0.0
+        # Row 1: vy = (0.33 * 70 * sin 0.1 + (1.45 - 1.0) * 0.2)/2.
         assert out[1, 1] == pytest.approx((23.1 * 0.09983341664682815 + 0.09) / 2, abs=1e-12)
 
     def test_run_kinematic_reports_only_vx_vy(self, traj, z):

@@ -3,11 +3,13 @@
 import argparse
 import sys
 
+from . import montecarlo as _montecarlo
 from . import reproduce as _reproduce
 from . import simulate as _simulate
+from . import tune as _tune
 
 # Each subcommand module provides NAME, add_parser(subparsers) and run(args) -> int.
-SUBCOMMANDS = [_simulate, _reproduce]
+SUBCOMMANDS = [_simulate, _reproduce, _montecarlo, _tune]
 
 
 def build_parser() -> argparse.ArgumentParser:

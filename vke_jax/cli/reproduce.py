@@ -5,7 +5,7 @@ import os
 import time
 
 from ..estimators import truth_of
-from ..io import ensure_writable_dir, write_json
+from ..io import ensure_writable_dir, load_filter_params, write_json
 from ..reproduction import THESIS_OFFSETS, WINDOW, reproduce, summarize
 
 NAME = "reproduce"
@@ -27,6 +27,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--rate", type=float, default=1000.0, help="sensor rate [Hz] (1000)")
     p.add_argument("--out", default="reproduction", help="output directory (./reproduction)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--params", help="params.json from `vke tune`: replaces that filter's model")
     p.set_defaults(run=run)
 
 
@@ -148,7 +149,13 @@ def run(args: argparse.Namespace) -> int:
     def say(text):
         print(f"[{time.perf_counter() - start:6.1f} s] {text}", flush=True)
 
-    rep = reproduce(seeds=args.seeds, offsets=args.offsets, rate=args.rate, progress=say)
+    models = {}
+    if args.params:
+        kind, model = load_filter_params(args.params)
+        models[f"{kind}_model"] = model
+        say(f"using the tuned {kind.upper()} filter from {args.params}")
+    rep = reproduce(seeds=args.seeds, offsets=args.offsets, rate=args.rate, progress=say,
+                    **models)  # fmt: skip
     say("computing error tables")
     summary = {
         "window": list(WINDOW),

@@ -297,17 +297,27 @@ def update(
 
     y_prior, H_prior = linearise(x)
     S0, chol0, _ = gain(P, H_prior, R_eff)
-    y, H = y_prior, H_prior
-    for j, beta in enumerate(split_weights(splits, split_ratio)):
-        R_sub = R_eff / beta
+
+    def sub_update(x, P, R_sub, y, H):
         x_ref = x
         for i in range(iterations):
-            if i > 0 or j > 0:
+            if i > 0:
                 y, H = linearise(x)
             _, _, K = gain(P, H, R_sub)
             x = x_ref + K @ (y - H @ (x_ref - x))
         IKH = eye - K @ H
-        P = symmetrize(IKH @ P @ IKH.T + K @ R_sub @ K.T)
+        return x, symmetrize(IKH @ P @ IKH.T + K @ R_sub @ K.T)
+
+    if splits == 1:
+        x, P = sub_update(x, P, R_eff, y_prior, H_prior)
+    else:
+        # A scan, not an unrolled loop: the compiled program stays the size of one update.
+        def body(carry, beta):
+            x, P = carry
+            return sub_update(x, P, R_eff / beta, *linearise(x)), None
+
+        weights = jnp.asarray(split_weights(splits, split_ratio), dtype=x.dtype)
+        (x, P), _ = jax.lax.scan(body, (x, P), weights)
 
     y0 = y_prior
     white = cho_solve_unrolled(chol0, y0[:, None])[:, 0]

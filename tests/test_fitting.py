@@ -1,0 +1,163 @@
+"""Tuning through the filter: transforms, gradients vs finite differences, the LS demo, errors."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import vke_jax as vk
+from vke_jax.fitting import (
+    Trainable,
+    TuningBatch,
+    _forward,
+    _inverse,
+    apply_unconstrained,
+    fit,
+    initial_unconstrained,
+    make_loss,
+    preset_trainables,
+)
+from vke_jax.metrics import rmse, window_mask
+
+
+def _batch(traj, seeds, e=0.5):
+    keys = jax.vmap(jax.random.key)(jnp.asarray(seeds))
+    z = jax.vmap(lambda k: vk.sample_sensors(traj, key=k))(keys)
+    return TuningBatch(traj, z, jnp.full((len(seeds),), e))
+
+
+@pytest.fixture(scope="module")
+def short_traj():
+    return vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.ThesisManeuver(),
+                       rate=200.0, duration=0.4)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def thesis_traj_250():
+    return vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.ThesisManeuver(), rate=250.0)
+
+
+@pytest.mark.parametrize("transform", ["exp", "softplus", "identity", "diag_exp", "cholesky"])
+def test_transforms_round_trip(transform):
+    if transform in ("diag_exp", "cholesky"):
+        a = np.array([[2.0, 0.3, 0.0], [0.3, 1.0, 0.1], [0.0, 0.1, 0.5]])
+        value = a if transform == "cholesky" else np.diag(np.diag(a))
+    else:
+        value = np.array([0.2, 3.0])
+    back = _forward(transform, _inverse(transform, value))
+    np.testing.assert_allclose(back, value, rtol=1e-12, atol=1e-14)
+
+
+def test_unknown_transform_and_missing_leaf():
+    with pytest.raises(ValueError, match="unknown transform"):
+        _forward("square", jnp.ones(2))
+    model = vk.LinearStochasticModel()
+    with pytest.raises(ValueError, match="does not exist"):
+        initial_unconstrained(model, [Trainable("c2", lambda m: m.tire.c2, "exp")])
+    with pytest.raises(ValueError, match="outside the range"):
+        initial_unconstrained(model, [Trainable("neg", lambda m: m.Q - 1.0, "exp")])
+
+
+def _central_difference(f, theta, name, index, h):
+    """Richardson-extrapolated central difference, O(h^4): the filter losses have large
+    third derivatives, so the plain O(h^2) difference is not accurate to 1e-5."""
+
+    def shifted(delta):
+        th = dict(theta)
+        th[name] = theta[name].at[index].add(delta)
+        return f(th)
+
+    def central(step):
+        return (shifted(step) - shifted(-step)) / (2 * step)
+
+    return (4 * central(h / 2) - central(h)) / 3
+
+
+@pytest.mark.parametrize(
+    "kind, filter_kind, targets",
+    [("rmse", "ls", ("q",)), ("nll", "ls", ("r",)), ("nees", "ls", ("q",)),
+     ("nll", "nd", ("burckhardt",)), ("rmse", "nd", ("lambda-noise",))],
+)  # fmt: skip
+def test_gradients_agree_with_central_differences(short_traj, kind, filter_kind, targets):
+    model = vk.LinearStochasticModel() if filter_kind == "ls" else vk.default_nd_model()
+    trainables = preset_trainables(filter_kind, targets)
+    batch = _batch(short_traj, [0, 1])
+    loss = make_loss(kind, filter_kind, window=(0.1, 0.4))
+    theta = initial_unconstrained(model, trainables)
+
+    @jax.jit
+    def f(th):
+        return loss(apply_unconstrained(model, trainables, th), batch)
+
+    grads = jax.grad(f)(theta)
+    name = trainables[0].name
+    g = np.asarray(grads[name]).ravel()
+    for flat in np.argsort(-np.abs(g))[:2]:  # the two most sensitive entries
+        index = np.unravel_index(flat, np.shape(theta[name]))
+        fd = float(_central_difference(f, theta, name, index, 2e-4))
+        assert abs(g[flat] - fd) <= 1e-5 * abs(fd) + 1e-9, (name, index, g[flat], fd)
+
+
+def test_ls_q_tuning_cuts_held_out_force_error(thesis_traj_250):
+    """Demonstration 1 at a small size: 2+2 seeds at 250 Hz, 30 Adam steps."""
+    traj = thesis_traj_250
+    train, test = _batch(traj, [0, 1]), _batch(traj, [100, 101])
+    model = vk.LinearStochasticModel()
+    result = fit(model, preset_trainables("ls", ["q"]), make_loss("rmse", "ls"), train,
+                 learning_rate=0.3, steps=30, progress=False)  # fmt: skip
+    assert result.ok and result.steps == 30
+    assert result.history["loss"][-1] < 0.2 * result.history["loss"][0]
+
+    mask = window_mask(traj.ts, (0.5, 3.0))
+
+    @jax.jit
+    def held_out(m):
+        est = jax.vmap(lambda z, e: vk.run_ls(traj, z, e, model=m).estimate)(test.z, test.e)
+        return jax.vmap(lambda x: rmse(x, vk.truth_of(traj), mask))(est).mean(axis=0)
+
+    before, after = np.asarray(held_out(model)), np.asarray(held_out(result.params))
+    force_before = np.sqrt(np.mean(before[3:] ** 2))
+    force_after = np.sqrt(np.mean(after[3:] ** 2))
+    assert force_after < force_before / 3, (force_before, force_after)
+    assert np.all(after[:2] <= before[:2] * 1.02), (before[:2], after[:2])
+
+
+def test_non_finite_loss_stops_and_keeps_last_good():
+    params = {"a": jnp.array(1.0)}
+    trainables = [Trainable("a", lambda p: p["a"], "identity")]
+
+    def loss(p, batch):
+        a = p["a"]
+        return (a - 3.0) ** 2 + jnp.where(a > 1.5, jnp.nan, 0.0)
+
+    result = fit(params, trainables, loss, None, learning_rate=0.3, steps=50, progress=False)
+    assert not result.ok
+    assert "not finite" in result.message
+    assert float(result.params["a"]) <= 1.5
+    assert np.isfinite(result.final_loss)
+
+
+def test_bad_arguments():
+    params = {"a": jnp.array(1.0)}
+    trainables = [Trainable("a", lambda p: p["a"], "identity")]
+
+    def loss(p, batch):
+        return p["a"] ** 2
+
+    with pytest.raises(ValueError, match="learning rate must be > 0"):
+        fit(params, trainables, loss, None, learning_rate=0.0, progress=False)
+    with pytest.raises(ValueError, match="training set is empty"):
+        fit(params, trainables, loss, TuningBatch(None, jnp.zeros((0, 3, 5)), jnp.zeros(0)),
+            progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="needs the ND filter"):
+        preset_trainables("ls", ["burckhardt"])
+    with pytest.raises(ValueError, match="loss must be"):
+        make_loss("mae", "ls")
+
+
+def test_early_stopping():
+    params = {"a": jnp.array(1.0)}
+    trainables = [Trainable("a", lambda p: p["a"], "identity")]
+    result = fit(params, trainables, lambda p, b: jnp.asarray(1.0) + 0.0 * p["a"], None,
+                 steps=50, patience=3, progress=False)  # fmt: skip
+    assert result.steps == 4 and "early" in result.message

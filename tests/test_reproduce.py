@@ -1,0 +1,130 @@
+"""The thesis reproduction (issue 3): the thesis' claims on 16 seeds at 1 kHz over the full
+3 s run, determinism, reuse of the compiled program, and the summary's contract."""
+
+import logging
+
+import jax
+import numpy as np
+import pytest
+
+from vke_jax.estimators import truth_of
+from vke_jax.metrics import rmse, window_mask
+from vke_jax.reproduction import (
+    ESTIMATORS,
+    REPORTED,
+    THESIS_OFFSETS,
+    WINDOW,
+    reproduce,
+    summarize,
+)
+
+FORCES = ("Fxf", "Fyf", "Fxr", "Fyr")
+SMALL = dict(seeds=2, offsets=(0.1, 1.0), rate=1000.0, duration=3.0)  # shared with the CLI test
+
+
+@pytest.fixture(scope="module")
+def rep16():
+    return reproduce(seeds=16, offsets=THESIS_OFFSETS, rate=1000.0, duration=3.0)
+
+
+@pytest.fixture(scope="module")
+def rows16(rep16):
+    return {(r["estimator"], r["e"]): r for r in summarize(rep16, WINDOW)}
+
+
+@pytest.fixture(scope="module")
+def small():
+    return reproduce(**SMALL)
+
+
+def test_default_nd_never_diverges(rep16, rows16):
+    assert np.asarray(rep16.diverged["nd"]).shape == (4, 16)
+    for e in THESIS_OFFSETS:
+        assert rows16[("nd", e)]["diverged"] == 0, e
+        assert rows16[("nd", e)]["runs"] == 16
+
+
+@pytest.mark.parametrize("e", [e for e in THESIS_OFFSETS if e <= 0.5])
+def test_nd_accuracy_at_small_offsets(rows16, e):
+    rmse = rows16[("nd", e)]["rmse"]
+    assert rmse["vx"] <= 0.25, rmse
+    assert rmse["vy"] <= 0.15, rmse
+
+
+@pytest.mark.parametrize("e", THESIS_OFFSETS)
+def test_nd_beats_ls(rows16, e):
+    nd, ls = rows16[("nd", e)]["rmse"], rows16[("ls", e)]["rmse"]
+    for q in ("vy", *FORCES):
+        assert nd[q] < ls[q], (q, nd[q], ls[q])
+    if e >= 0.3:
+        assert nd["vx"] < ls["vx"], (nd["vx"], ls["vx"])
+
+
+def test_kinematic_is_wrong_once_the_wheels_slip(rows16):
+    for e in THESIS_OFFSETS:
+        assert rows16[("kinematic", e)]["rmse"]["vx"] > 3 * rows16[("nd", e)]["rmse"]["vx"]
+
+
+def test_summary_contract(rep16):
+    rows = summarize(rep16)
+    assert [(r["estimator"], r["e"]) for r in rows] == [
+        (name, e) for name in ESTIMATORS for e in THESIS_OFFSETS
+    ]
+    for row in rows:
+        assert set(row) == {"estimator", "e", "rmse", "rmse_std", "diverged", "runs"}
+        assert set(row["rmse"]) == set(REPORTED[row["estimator"]])
+        assert set(row["rmse_std"]) == set(row["rmse"])
+        assert isinstance(row["diverged"], int) and 0 <= row["diverged"] <= row["runs"] == 16
+        if row["diverged"] < row["runs"]:
+            assert all(v >= 0 and np.isfinite(v) for v in row["rmse"].values())
+    assert set(rows[0]["rmse"]) == {"vx", "vy"}  # kinematic: velocities only
+
+
+def test_shapes(rep16):
+    T = rep16.traj.ts.shape[0]
+    assert T == 3001
+    for name in ESTIMATORS:
+        assert rep16.estimate[name].shape == (4, 16, T, 7)
+        assert rep16.std[name].shape == (4, 16, T, 7)
+        assert rep16.lam[name].shape == (4, 16, T)
+        assert rep16.diverged[name].shape == (4, 16)
+
+
+def test_deterministic_and_not_recompiled(small, caplog):
+    with jax.log_compiles(), caplog.at_level(logging.WARNING):
+        again = reproduce(**SMALL)
+        jax.jit(lambda x: x + 1.0)(1.0)  # a fresh function: proves compiles are captured
+    messages = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
+    assert any("<lambda>" in m for m in messages), messages
+    assert not [m for m in messages if "_program" in m], messages
+    for field in ("estimate", "std", "lam", "diverged"):
+        for name in ESTIMATORS:
+            a, b = np.asarray(getattr(small, field)[name]), np.asarray(getattr(again, field)[name])
+            assert np.array_equal(a, b, equal_nan=True), (field, name)
+    assert summarize(small) == summarize(again)
+
+
+def test_seed_i_is_the_same_run_in_any_batch(small, rep16):
+    """Seed i draws key(i) whatever the batch: the 2-seed run is a sub-batch of the 16-seed.
+
+    Not bitwise: a different batch size vectorises differently, and the first updates from
+    P0 = 1e6 I amplify round-off (to ~1e-4 relative in the early force estimates). The
+    thesis' plain ND filter is left out: it diverges, and where is round-off sensitive."""
+    truth = truth_of(small.traj)
+    mask = window_mask(small.traj.ts, WINDOW)
+    per_run = jax.vmap(jax.vmap(lambda est: rmse(est, truth, mask)))
+    for name in ("kinematic", "ls", "nd"):
+        sub = (np.array([0, 3])[:, None], np.arange(2)[None, :])  # e = 0.1, 1; seeds 0, 1
+        big = np.asarray(rep16.estimate[name])[sub]
+        assert np.array_equal(
+            np.asarray(small.diverged[name]), np.asarray(rep16.diverged[name])[sub]
+        )
+        a, b = np.asarray(per_run(small.estimate[name])), np.asarray(per_run(big))
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+
+
+def test_errors():
+    with pytest.raises(ValueError, match="seeds must be >= 1, got 0"):
+        reproduce(seeds=0)
+    with pytest.raises(ValueError, match="offsets must not be empty"):
+        reproduce(offsets=())

@@ -1,0 +1,204 @@
+"""`vke tune`: tune filter parameters by gradient through the simulated-and-filtered runs."""
+
+import argparse
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..estimators import ESTIMATE_NAMES, default_nd_model, run_ls, run_nd, truth_of
+from ..filters.linear_stochastic import LinearStochasticModel
+from ..fitting import TUNE_TARGETS, TuningBatch, fit, make_loss, preset_trainables
+from ..io import ensure_writable_dir, save_filter_params, write_json
+from ..maneuvers import ThesisManeuver
+from ..metrics import rmse, window_mask
+from ..sensors import sample_sensors
+from ..vehicle.params import BurckhardtParams, VehicleParams
+from ..vehicle.plant import simulate
+
+NAME = "tune"
+INIT_KEYS = ("c1", "c2", "c3", "q_lambda", "q", "r")
+
+
+def add_parser(subparsers) -> None:
+    """Register `vke tune`."""
+    p = subparsers.add_parser(
+        NAME,
+        help="tune noise covariances, Burckhardt coefficients or lambda noise by gradient",
+        description="Simulate the thesis manoeuvre, draw training and held-out noise seeds, "
+        "and tune the chosen leaves of the LS or ND design model with Adam through the whole "
+        "filter. Writes params.json, report.json and tuning.png.",
+    )
+    p.add_argument("--filter", choices=("ls", "nd"), required=True)
+    p.add_argument("--tune", required=True, type=_targets,
+                   help=f"comma-separated targets from {', '.join(TUNE_TARGETS)}")  # fmt: skip
+    p.add_argument("--loss", choices=("rmse", "nll", "nees"), default="rmse")
+    p.add_argument("--init", type=_init, default={},
+                   help="starting values, e.g. c1=0.8,c2=20,c3=0.3 or q_lambda=1e-4")  # fmt: skip
+    p.add_argument("--train-seeds", type=int, default=4)
+    p.add_argument("--test-seeds", type=int, default=4)
+    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--lr", type=float, default=0.1, help="Adam learning rate (0.1)")
+    p.add_argument("--e", type=float, default=0.5, help="initial offset of the filters (0.5)")
+    p.add_argument("--rate", type=float, default=1000.0, help="sensor rate [Hz] (1000)")
+    p.add_argument("--duration", type=float, default=3.0, help="run length [s] (3)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(run=run)
+
+
+def _targets(text: str) -> tuple[str, ...]:
+    values = tuple(v.strip() for v in text.split(",") if v.strip())
+    bad = [v for v in values if v not in TUNE_TARGETS]
+    if bad or not values:
+        raise argparse.ArgumentTypeError(f"unknown target(s) {bad}; choose from {TUNE_TARGETS}")
+    return values
+
+
+def _init(text: str) -> dict[str, float]:
+    out = {}
+    for item in (v for v in text.split(",") if v.strip()):
+        key, _, value = item.partition("=")
+        key = key.strip()
+        if key not in INIT_KEYS:
+            raise argparse.ArgumentTypeError(f"unknown --init key {key!r}; use {INIT_KEYS}")
+        try:
+            out[key] = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"--init {key} needs a number, got {value!r}"
+            ) from None
+    return out
+
+
+def initial_model(filter_kind: str, targets, init: dict[str, float]):
+    """The design model tuning starts from: defaults, then the `--init` values."""
+    import equinox as eqx
+
+    if filter_kind == "ls":
+        model = LinearStochasticModel()
+    else:
+        model = default_nd_model()
+    for key in ("c1", "c2", "c3"):
+        if key in init:
+            if filter_kind != "nd":
+                raise ValueError(f"--init {key} applies to the ND filter only.")
+            model = eqx.tree_at(lambda m, k=key: getattr(m.tire, k), model, init[key])
+    if "q" in init:
+        model = eqx.tree_at(lambda m: m.Q, model, init["q"] * jnp.eye(model.Q.shape[0]))
+    if "r" in init:
+        model = eqx.tree_at(lambda m: m.R, model, init["r"] * jnp.eye(model.R.shape[0]))
+    if "q_lambda" in init:
+        if filter_kind != "nd":
+            raise ValueError("--init q_lambda applies to the ND filter only.")
+        model = eqx.tree_at(lambda m: m.Q, model, model.Q.at[7, 7].set(init["q_lambda"]))
+    if filter_kind == "nd" and "q" in targets:
+        # A log-parametrised diagonal needs positive starting values.
+        Q = model.Q + jnp.diag(jnp.where(jnp.diagonal(model.Q) > 0, 0.0, 1e-8))
+        model = eqx.tree_at(lambda m: m.Q, model, Q)
+    return model
+
+
+def tuning_batches(n_train, n_test, e, rate, duration):
+    """The true run and the training / held-out batches (seeds 0.. and 1000..)."""
+    traj = simulate(VehicleParams(), BurckhardtParams(), ThesisManeuver(), rate=rate,
+                    duration=duration)  # fmt: skip
+
+    def batch(seeds):
+        keys = jax.vmap(jax.random.key)(jnp.asarray(seeds))
+        z = jax.vmap(lambda k: sample_sensors(traj, key=k))(keys)
+        return TuningBatch(traj, z, jnp.full((len(seeds),), float(e)))
+
+    return traj, batch(list(range(n_train))), batch(list(range(1000, 1000 + n_test)))
+
+
+def held_out_rmse(filter_kind, model, batch, window=(0.5, 3.0)) -> dict[str, float]:
+    """Mean over the batch's seeds of the RMSE per quantity over `window`."""
+    runner = run_ls if filter_kind == "ls" else run_nd
+    traj = batch.traj
+    mask = window_mask(traj.ts, window)
+
+    @jax.jit
+    def per_seed(model, z, e):
+        return jax.vmap(lambda zz, ee: rmse(runner(traj, zz, ee, model=model).estimate,
+                                             truth_of(traj), mask))(z, e)  # fmt: skip
+
+    values = np.asarray(per_seed(model, batch.z, batch.e)).mean(axis=0)
+    return {q: float(v) for q, v in zip(ESTIMATE_NAMES, values, strict=True)}
+
+
+def plot_history(history, trainables, path) -> None:
+    """PNG of the loss curve and of the tuned parameters' paths."""
+    from ..plots import plt
+
+    fig, axes = plt.subplots(1 + len(trainables), 1, figsize=(7, 2.4 * (1 + len(trainables))))
+    axes = np.atleast_1d(axes)
+    axes[0].semilogy(history["loss"] - min(0.0, np.min(history["loss"])) + 1e-12)
+    axes[0].set_ylabel("loss")
+    for ax, t in zip(axes[1:], trainables, strict=True):
+        values = np.asarray(history[t.name])
+        values = values.reshape(len(values), -1)
+        if t.transform == "diag_exp":
+            n = int(np.sqrt(values.shape[1]))
+            values = values[:, :: n + 1]
+        ax.semilogy(values)
+        ax.set_ylabel(t.name)
+    axes[-1].set_xlabel("step")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run `vke tune`."""
+    if not args.lr > 0:
+        raise ValueError(f"--lr must be > 0, got {args.lr}.")
+    if args.train_seeds < 1:
+        raise ValueError("the training set is empty: --train-seeds must be >= 1.")
+    if args.test_seeds < 1:
+        raise ValueError("--test-seeds must be >= 1: the report always gives held-out figures.")
+    if args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}.")
+    out = ensure_writable_dir(args.out)
+    trainables = preset_trainables(args.filter, args.tune)
+    model0 = initial_model(args.filter, args.tune, args.init)
+    start = time.perf_counter()
+    print(f"simulating; {args.train_seeds} training and {args.test_seeds} held-out seeds")
+    _, train, test = tuning_batches(args.train_seeds, args.test_seeds, args.e, args.rate,
+                                    args.duration)  # fmt: skip
+    loss = make_loss(args.loss, args.filter)
+    loss_jit = jax.jit(loss)
+    before = {"train": float(loss_jit(model0, train)), "test": float(loss_jit(model0, test))}
+    print(f"tuning {', '.join(t.name for t in trainables)} by the {args.loss} loss")
+    result = fit(model0, trainables, loss, train, learning_rate=args.lr, steps=args.steps,
+                 progress=not args.no_progress)  # fmt: skip
+    save_filter_params(os.path.join(out, "params.json"), args.filter, result.params)
+    after = {"train": result.final_loss, "test": float(loss_jit(result.params, test))}
+    report = {
+        "loss": args.loss,
+        "filter": args.filter,
+        "tune": list(args.tune),
+        "train": {"before": before["train"], "after": after["train"]},
+        "test": {"before": before["test"], "after": after["test"]},
+        "rmse_test_before": held_out_rmse(args.filter, model0, test),
+        "rmse_test_after": held_out_rmse(args.filter, result.params, test),
+        "steps": result.steps,
+        "message": result.message,
+        "wall_s": time.perf_counter() - start,
+        "tuned": {t.name: np.asarray(t.get(result.params)) for t in trainables},
+    }
+    if args.filter == "nd":
+        tire = result.params.tire
+        report["identifiable"] = {"c2": float(tire.c2), "c3_over_c1": float(tire.c3 / tire.c1)}
+    write_json(os.path.join(out, "report.json"), report)
+    plot_history(result.history, trainables, os.path.join(out, "tuning.png"))
+    print(f"{result.message}; held-out loss {before['test']:.4g} -> {after['test']:.4g}; "
+          f"wrote {out}/params.json, report.json, tuning.png")  # fmt: skip
+    if not result.ok:
+        print(f"vke tune: error: {result.message}")
+        return 1
+    return 0

@@ -1,0 +1,377 @@
+"""Gradient-based tuning through the whole filter (optax), batched over noise seeds.
+
+The user says which leaves are trainable with `Trainable(name, where, transform)`: `where`
+picks the leaf out of the parameters (as in `eqx.tree_at`), `transform` maps an
+unconstrained array to the leaf's value (positivity by `exp`/`softplus`, a covariance by its
+log-diagonal or a Cholesky factor). `fit` runs an optax optimiser on the unconstrained
+values, records a history (loss, gradient norm, values per step), rejects a step whose loss
+or gradient is not finite (and stops, keeping the last good parameters), and can stop early.
+
+Losses are pure functions of (parameters, batch) built by `make_loss`:
+- "rmse": supervised, against the simulator's truth. The loss is the mean over the chosen
+  quantities of (RMSE_q / scale_q)^2, where scale_q is the error a user would call "one
+  unit" (`DEFAULT_SCALES`: 0.1 m/s for vx and vy, 0.01 rad/s for r, 100 N for a force), so
+  quantities of different units weigh alike and the loss is dimensionless.
+- "nll": the negative log-likelihood of the innovations per sample (needs no truth: works
+  on logged data).
+- "nees": a consistency loss, (mean normalised error squared / k - 1)^2 over the k reported
+  quantities with their filter standard deviations (the diagonal NEES), which pushes the
+  filter's covariance to match its actual errors.
+
+Gradients flow through the `lax.scan` of the filter, whose step is `jax.checkpoint`ed
+(`FilterOptions(checkpoint=True)`, the default), so the reverse pass stores one carry per
+sample instead of every intermediate.
+"""
+
+from collections.abc import Callable, Sequence
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ._types import Array, Float
+from .estimators import ESTIMATE_NAMES, run_ls, run_nd, truth_of
+from .filters.ekf import FilterOptions
+from .metrics import window_mask
+from .vehicle.plant import Trajectory
+
+Transform = Literal["exp", "softplus", "identity", "diag_exp", "cholesky"]
+DEFAULT_SCALES = {"vx": 0.1, "vy": 0.1, "r": 0.01, "Fxf": 100.0, "Fyf": 100.0, "Fxr": 100.0,
+                  "Fyr": 100.0}  # fmt: skip
+
+
+def _forward(transform: str, theta):
+    if transform == "exp":
+        return jnp.exp(theta)
+    if transform == "softplus":
+        return jax.nn.softplus(theta)
+    if transform == "identity":
+        return theta
+    if transform == "diag_exp":
+        return jnp.diag(jnp.exp(theta))
+    if transform == "cholesky":
+        n = int(round((np.sqrt(8 * theta.shape[0] + 1) - 1) / 2))
+        rows, cols = np.tril_indices(n)
+        L = jnp.zeros((n, n), theta.dtype).at[rows, cols].set(theta)
+        L = L.at[np.arange(n), np.arange(n)].set(jnp.exp(jnp.diagonal(L)))
+        return L @ L.T
+    raise ValueError(
+        f"unknown transform {transform!r}; use exp, softplus, identity, diag_exp or cholesky."
+    )
+
+
+def _inverse(transform: str, value):
+    value = jnp.asarray(value, float)
+    if transform == "exp":
+        return jnp.log(value)
+    if transform == "softplus":
+        return value + jnp.log(-jnp.expm1(-value))
+    if transform == "identity":
+        return value
+    if transform == "diag_exp":
+        return jnp.log(jnp.diagonal(value))
+    if transform == "cholesky":
+        L = jnp.linalg.cholesky(value)
+        L = L.at[np.arange(L.shape[0]), np.arange(L.shape[0])].set(jnp.log(jnp.diagonal(L)))
+        return L[np.tril_indices(L.shape[0])]
+    return _forward(transform, value)  # raises the unknown-transform error
+
+
+class Trainable(eqx.Module):
+    """One trainable leaf: a name for reports, where it sits, how it is constrained.
+
+    Attributes:
+        name: label in the history and reports (e.g. "c2", "Q_diag").
+        where: function from the parameters to the leaf, as for `eqx.tree_at`.
+        transform: "exp" or "softplus" (positive scalar/array), "identity", "diag_exp"
+            (a diagonal covariance from its log-diagonal) or "cholesky" (a full covariance
+            from a Cholesky factor with log-diagonal).
+        index: train only this entry of the leaf array (e.g. (7, 7) for the lambda noise
+            in the ND model's Q); None trains the whole leaf.
+
+    Example:
+        >>> Trainable("c2", lambda m: m.tire.c2, "exp")  # doctest: +SKIP
+    """
+
+    name: str = eqx.field(static=True)
+    where: Callable = eqx.field(static=True)
+    transform: str = eqx.field(static=True, default="exp")
+    index: tuple[int, ...] | None = eqx.field(static=True, default=None)
+
+    def get(self, params):
+        """The constrained value this trainable controls."""
+        value = self.where(params)
+        return value if self.index is None else jnp.asarray(value)[self.index]
+
+    def set(self, params, value):
+        """`params` with this trainable's value replaced by `value`."""
+        if self.index is not None:
+            value = jnp.asarray(self.where(params)).at[self.index].set(value)
+        return eqx.tree_at(self.where, params, value)
+
+
+def initial_unconstrained(params, trainables: Sequence[Trainable]) -> dict[str, Array]:
+    """The unconstrained starting values of the trainable leaves of `params`.
+
+    Raises:
+        ValueError: a trainable leaf does not exist in `params`, or its value is outside the
+            transform's range (e.g. a non-positive value under "exp").
+    """
+    theta = {}
+    for t in trainables:
+        try:
+            value = t.get(params)
+        except (AttributeError, IndexError, KeyError, TypeError) as err:
+            raise ValueError(
+                f"trainable {t.name!r} does not exist in the parameters: {err}."
+            ) from None
+        value = jnp.asarray(value, float)
+        u = _inverse(t.transform, value)
+        if not bool(jnp.all(jnp.isfinite(u))):
+            raise ValueError(
+                f"trainable {t.name!r} has a starting value {np.asarray(value).tolist()} "
+                f"outside the range of its transform {t.transform!r}."
+            )
+        theta[t.name] = u
+    return theta
+
+
+def apply_unconstrained(params, trainables: Sequence[Trainable], theta: dict[str, Array]):
+    """`params` with each trainable leaf replaced by transform(theta[name])."""
+    for t in trainables:
+        params = t.set(params, _forward(t.transform, theta[t.name]))
+    return params
+
+
+class TuningBatch(eqx.Module):
+    """Data to tune on: one true trajectory and S noisy sensor records with offsets.
+
+    Attributes:
+        traj: the true trajectory (its truth is used only by supervised losses).
+        z: (S, T, 5) sensor records.
+        e: (S,) initial offsets of the filters.
+    """
+
+    traj: Trajectory
+    z: Float[Array, "S T 5"]
+    e: Float[Array, " S"]
+
+
+def make_loss(
+    kind: Literal["rmse", "nll", "nees"],
+    filter_kind: Literal["ls", "nd"],
+    *,
+    quantities: Sequence[str] = ESTIMATE_NAMES,
+    scales: dict[str, float] | None = None,
+    window: tuple[float, float] = (0.5, 3.0),
+    options: FilterOptions | None = None,
+) -> Callable:
+    """A loss `loss(model, batch) -> scalar` that runs the filter over every seed.
+
+    Args:
+        kind: "rmse", "nll" or "nees" (see the module docstring).
+        filter_kind: "ls" (`run_ls`) or "nd" (`run_nd`, robust default start).
+        quantities: which of [vx, vy, r, Fxf, Fyf, Fxr, Fyr] the rmse/nees losses use.
+        scales: RMSE scale per quantity (defaults `DEFAULT_SCALES`), in its SI unit.
+        window: time window [s] of the rmse/nees losses.
+        options: filter options (ND default: its robust start).
+    """
+    if kind not in ("rmse", "nll", "nees"):
+        raise ValueError(f"loss must be 'rmse', 'nll' or 'nees', got {kind!r}.")
+    if filter_kind not in ("ls", "nd"):
+        raise ValueError(f"filter must be 'ls' or 'nd', got {filter_kind!r}.")
+    unknown = [q for q in quantities if q not in ESTIMATE_NAMES]
+    if unknown:
+        raise ValueError(f"unknown quantities {unknown}; choose from {list(ESTIMATE_NAMES)}.")
+    scales = {**DEFAULT_SCALES, **(scales or {})}
+    idx = jnp.array([ESTIMATE_NAMES.index(q) for q in quantities])
+    scale = jnp.array([scales[q] for q in quantities])
+    runner = run_ls if filter_kind == "ls" else run_nd
+
+    def one(model, traj, z, e):
+        run = runner(traj, z, e, model=model, options=options)
+        mask = window_mask(traj.ts, window).astype(float)
+        if kind == "nll":
+            return -jnp.mean(run.result.loglik)
+        err = (run.estimate - truth_of(traj))[:, idx]
+        if kind == "rmse":
+            return jnp.sum(mask[:, None] * err**2, axis=0) / jnp.sum(mask)
+        nees = jnp.sum((err / run.std[:, idx]) ** 2, axis=-1)
+        return jnp.sum(mask * nees) / jnp.sum(mask)
+
+    def loss(model, batch: TuningBatch):
+        per_seed = jax.vmap(one, in_axes=(None, None, 0, 0))(model, batch.traj, batch.z, batch.e)
+        if kind == "nll":
+            return jnp.mean(per_seed)
+        if kind == "rmse":
+            mse = jnp.mean(per_seed, axis=0)  # (k,) mean square error over seeds
+            return jnp.mean(mse / scale**2)
+        return (jnp.mean(per_seed) / len(quantities) - 1.0) ** 2
+
+    return loss
+
+
+class FitResult(eqx.Module):
+    """Outcome of `fit`.
+
+    Attributes:
+        params: the parameters after the last accepted step (the last good ones).
+        history: {"loss": (K,), "grad_norm": (K,), name: (K, ...) constrained values} for the
+            K accepted steps (value before each step; the final loss is `final_loss`).
+        final_loss: loss at `params`.
+        steps: accepted steps. message: why the run stopped.
+        ok: False when it stopped on a non-finite loss or gradient.
+    """
+
+    params: object
+    history: dict
+    final_loss: float
+    steps: int
+    message: str
+    ok: bool
+
+
+def fit(
+    params,
+    trainables: Sequence[Trainable],
+    loss: Callable,
+    batch,
+    *,
+    optimizer: optax.GradientTransformation | None = None,
+    learning_rate: float = 0.05,
+    steps: int = 100,
+    patience: int | None = None,
+    min_delta: float = 0.0,
+    progress: bool = True,
+) -> FitResult:
+    """Minimise `loss(params, batch)` over the trainable leaves by gradient descent.
+
+    Args:
+        params: any pytree of parameters (e.g. a design model).
+        trainables: which leaves to tune and how they are constrained.
+        loss: a pure function (params, batch) -> scalar (see `make_loss`).
+        batch: the training data (e.g. a `TuningBatch`).
+        optimizer: an optax transformation; default `optax.adam(learning_rate)`.
+        learning_rate: used by the default optimiser, > 0.
+        steps: maximum number of steps, >= 1.
+        patience: stop when the loss has not improved by `min_delta` for this many steps.
+        progress: show a tqdm progress bar with the current loss.
+
+    Returns:
+        A `FitResult`.
+
+    Example:
+        >>> result = fit(model, [Trainable("Q", lambda m: m.Q, "diag_exp")],
+        ...              make_loss("rmse", "ls"), batch, steps=50)  # doctest: +SKIP
+    """
+    if not learning_rate > 0:
+        raise ValueError(f"the learning rate must be > 0, got {learning_rate}.")
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}.")
+    if not trainables:
+        raise ValueError("give at least one trainable leaf.")
+    names = [t.name for t in trainables]
+    if len(set(names)) != len(names):
+        raise ValueError(f"trainable names must be unique, got {names}.")
+    z = getattr(batch, "z", None)
+    if z is not None and np.shape(z)[0] == 0:
+        raise ValueError("the training set is empty: give at least one seed.")
+    optimizer = optax.adam(learning_rate) if optimizer is None else optimizer
+    theta = initial_unconstrained(params, trainables)
+
+    @eqx.filter_jit
+    def value_and_grad(theta, params, batch):
+        return jax.value_and_grad(lambda th: loss(apply_unconstrained(params, trainables, th),
+                                                  batch))(theta)  # fmt: skip
+
+    @eqx.filter_jit
+    def apply_update(theta, opt_state, grads):
+        updates, opt_state = optimizer.update(grads, opt_state, theta)
+        return optax.apply_updates(theta, updates), opt_state
+
+    opt_state = optimizer.init(theta)
+    history = {"loss": [], "grad_norm": [], **{n: [] for n in names}}
+    best, since_best, message, ok = np.inf, 0, f"finished {steps} steps", True
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=steps, desc="tuning", leave=False)
+    accepted = 0
+    last_good, last_good_loss = theta, float("nan")
+    for step in range(steps):
+        value, grads = value_and_grad(theta, params, batch)
+        value = float(value)
+        gnorm = float(optax.global_norm(grads))
+        if not (np.isfinite(value) and np.isfinite(gnorm)):
+            message = (
+                f"stopped at step {step}: the loss or its gradient is not finite "
+                f"(loss {value}, |grad| {gnorm}); kept the last good parameters"
+            )
+            ok, theta = False, last_good  # fmt: skip
+            break
+        current = apply_unconstrained(params, trainables, theta)
+        history["loss"].append(value)
+        history["grad_norm"].append(gnorm)
+        for t in trainables:
+            history[t.name].append(np.asarray(t.get(current)))
+        last_good, last_good_loss = theta, value
+        theta, opt_state = apply_update(theta, opt_state, grads)
+        accepted += 1
+        if bar is not None:
+            bar.set_postfix(loss=f"{value:.4g}")
+            bar.update(1)
+        if value < best - min_delta:
+            best, since_best = value, 0
+        else:
+            since_best += 1
+            if patience is not None and since_best >= patience:
+                message = f"stopped early at step {step + 1}: no improvement for {patience} steps"
+                break
+    if bar is not None:
+        bar.close()
+    final_loss = last_good_loss
+    if ok:
+        final_loss = float(loss(apply_unconstrained(params, trainables, theta), batch))
+        if not np.isfinite(final_loss):
+            ok, message = (
+                False,
+                "the last step gave a non-finite loss; kept the previous parameters",
+            )
+            theta, final_loss = last_good, last_good_loss
+    final = apply_unconstrained(params, trainables, theta)
+    hist = {k: np.asarray(v) for k, v in history.items()}
+    return FitResult(final, hist, final_loss, accepted, message, ok)
+
+
+TUNE_TARGETS = ("q", "r", "burckhardt", "lambda-noise")
+
+
+def preset_trainables(filter_kind: str, targets: Sequence[str]) -> list[Trainable]:
+    """The trainables behind `vke tune --tune ...` for the LS or ND design model.
+
+    - "q": the diagonal of Q (log-parametrised); "r": the diagonal of R.
+    - "burckhardt" (ND only): c2 and c3 of the filter's tire model. c1 is frozen: c1 and
+      the estimated lambda only appear as their product (which sets the friction peak), so
+      the identifiable quantities are the shape, c2 and c3/c1, which the report gives.
+    - "lambda-noise" (ND only): the random-walk intensity Q[7, 7] of lambda.
+    """
+    out = []
+    for target in targets:
+        if target not in TUNE_TARGETS:
+            raise ValueError(f"unknown tuning target {target!r}; choose from {TUNE_TARGETS}.")
+        if target in ("burckhardt", "lambda-noise") and filter_kind != "nd":
+            raise ValueError(f"--tune {target} needs the ND filter (--filter nd).")
+        if target == "q":
+            out.append(Trainable("Q", lambda m: m.Q, "diag_exp"))
+        elif target == "r":
+            out.append(Trainable("R", lambda m: m.R, "diag_exp"))
+        elif target == "burckhardt":
+            out.append(Trainable("c2", lambda m: m.tire.c2, "exp"))
+            out.append(Trainable("c3", lambda m: m.tire.c3, "exp"))
+        else:
+            out.append(Trainable("q_lambda", lambda m: m.Q, "exp", index=(7, 7)))
+    return out
