@@ -161,8 +161,8 @@ class TuningBatch(eqx.Module):
 
 
 def make_loss(
-    kind: Literal["rmse", "nll", "nees"],
-    filter_kind: Literal["ls", "nd"],
+    kind: str,
+    filter_kind: str,
     *,
     quantities: Sequence[str] = ESTIMATE_NAMES,
     scales: dict[str, float] | None = None,
@@ -287,12 +287,16 @@ def fit(
         return jax.value_and_grad(lambda th: loss(apply_unconstrained(params, trainables, th),
                                                   batch))(theta)  # fmt: skip
 
+    # optax mixes int32 step counts with floats; allow that even when the caller runs JAX
+    # with strict dtype promotion.
     @eqx.filter_jit
     def apply_update(theta, opt_state, grads):
-        updates, opt_state = optimizer.update(grads, opt_state, theta)
-        return optax.apply_updates(theta, updates), opt_state
+        with jax.numpy_dtype_promotion("standard"):
+            updates, opt_state = optimizer.update(grads, opt_state, theta)
+            return optax.apply_updates(theta, updates), opt_state
 
-    opt_state = optimizer.init(theta)
+    with jax.numpy_dtype_promotion("standard"):
+        opt_state = optimizer.init(theta)
     history = {"loss": [], "grad_norm": [], **{n: [] for n in names}}
     best, since_best, message, ok = np.inf, 0, f"finished {steps} steps", True
     bar = None
@@ -305,7 +309,7 @@ def fit(
     for step in range(steps):
         value, grads = value_and_grad(theta, params, batch)
         value = float(value)
-        gnorm = float(optax.global_norm(grads))
+        gnorm = float(optax.tree.norm(grads))
         if not (np.isfinite(value) and np.isfinite(gnorm)):
             message = (
                 f"stopped at step {step}: the loss or its gradient is not finite "
