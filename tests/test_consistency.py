@@ -109,6 +109,12 @@ def test_time_to_converge_and_friction_recovery():
     # |0.45 - 0.4| = 0.05 > 0.04; within 10% from sample 6 (t = 0.6), 0.3 s after the step.
     rec = consistency.friction_recovery_time(ts, lam_hat, lam_true, tolerance=0.1)
     assert float(rec) == pytest.approx(0.3)
+    # First entry vs staying in the band: an estimate that leaves the band again.
+    drifting = lam_hat.at[9:].set(0.2)
+    first = consistency.friction_recovery_time(ts, drifting, lam_true, tolerance=0.1)
+    assert float(first) == pytest.approx(0.3)
+    stays = consistency.friction_recovery_time(ts, drifting, lam_true, settle=True)
+    assert np.isnan(float(stays))
     assert np.isnan(float(consistency.friction_recovery_time(ts, lam_hat, jnp.ones(11))))
 
 

@@ -158,22 +158,29 @@ def friction_recovery_time(
     lam_true: Float[Array, " T"],
     *,
     tolerance: float = 0.1,
+    settle: bool = False,
 ) -> Float[Array, ""]:
-    """Time after a friction change until the lambda estimate is within `tolerance` for good.
+    """Time after a friction change until the lambda estimate comes within `tolerance`.
 
     The change is at `friction_change_index` (the first sample at the new level). The result
-    is the time from there until |lam_hat - lam_true| <= tolerance |lam_true| holds to the
-    end of the run [s]. NaN when the friction never changes or the estimate never settles.
+    is the time from there until |lam_hat - lam_true| <= tolerance |lam_true| first holds
+    [s]; with `settle=True`, until it holds to the end of the run (stricter: lambda is only
+    observable while the tires slip, so after a manoeuvre ends it may drift out of the band).
+    NaN when the friction never changes or the estimate never gets there.
 
     Args:
         ts: (T,) times [s]. lam_hat, lam_true: (T,) estimated and true friction scale [-].
         tolerance: relative band (0.1: within 10% of the new level).
+        settle: require the estimate to stay in the band to the end.
     """
     change = friction_change_index(lam_true)
     T = ts.shape[0]
     inside = jnp.abs(lam_hat - lam_true) <= tolerance * jnp.abs(lam_true)
-    inside = inside | (jnp.arange(T) < change)
-    index = jnp.maximum(_settling_index(inside), change)
+    after = jnp.arange(T) >= change
+    if settle:
+        index = jnp.maximum(_settling_index(inside | ~after), change)
+    else:
+        index = jnp.where(jnp.any(inside & after), jnp.argmax(inside & after), T)
     t = ts[jnp.minimum(index, T - 1)] - ts[jnp.minimum(change, T - 1)]
     return jnp.where((change > 0) & (index < T), t, jnp.nan)
 

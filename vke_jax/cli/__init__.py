@@ -3,13 +3,14 @@
 import argparse
 import sys
 
+from . import estimate as _estimate
 from . import montecarlo as _montecarlo
 from . import reproduce as _reproduce
 from . import simulate as _simulate
 from . import tune as _tune
 
 # Each subcommand module provides NAME, add_parser(subparsers) and run(args) -> int.
-SUBCOMMANDS = [_simulate, _reproduce, _montecarlo, _tune]
+SUBCOMMANDS = [_simulate, _reproduce, _montecarlo, _tune, _estimate]
 
 
 def build_parser() -> argparse.ArgumentParser:

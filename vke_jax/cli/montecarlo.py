@@ -19,6 +19,7 @@ import numpy as np
 
 from ..io import ensure_writable_dir, write_json
 from ..maneuvers import MANEUVERS
+from ._args import parse_offsets
 
 NAME = "montecarlo"
 FIGURES = ("envelopes.png", "consistency.png", "rmse_hist.png")
@@ -35,7 +36,7 @@ def add_parser(subparsers) -> None:
     )
     p.add_argument("--runs", type=int, default=64, help="number of runs N (64)")
     group = p.add_mutually_exclusive_group()
-    group.add_argument("--offsets", type=_offsets, default=None,
+    group.add_argument("--offsets", type=parse_offsets, default=None,
                        help="comma-separated offsets e, cycled over the runs")  # fmt: skip
     group.add_argument("--offset-range", type=_range, default=None,
                        help="A:B, offsets drawn uniformly in [A, B] (default 0:1)")  # fmt: skip
@@ -52,16 +53,6 @@ def add_parser(subparsers) -> None:
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
-
-
-def _offsets(text: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"offsets must be numbers like 0.1,0.3: {err}") from None
-    if not values:
-        raise argparse.ArgumentTypeError("give at least one offset")
-    return values
 
 
 def _range(text: str) -> tuple[float, float]:

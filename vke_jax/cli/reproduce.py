@@ -7,6 +7,7 @@ import time
 from ..estimators import truth_of
 from ..io import ensure_writable_dir, load_filter_params, write_json
 from ..reproduction import THESIS_OFFSETS, WINDOW, reproduce, summarize
+from ._args import parse_offsets
 
 NAME = "reproduce"
 FORCES = ("Fxf", "Fyf", "Fxr", "Fyr")
@@ -22,23 +23,13 @@ def add_parser(subparsers) -> None:
         "write summary.json, summary.md and the figures.",
     )
     p.add_argument("--seeds", type=int, default=8, help="noise seeds per offset (8)")
-    p.add_argument("--offsets", type=_offsets, default=THESIS_OFFSETS,
+    p.add_argument("--offsets", type=parse_offsets, default=THESIS_OFFSETS,
                    help="comma-separated initial offsets e (0.1,0.3,0.5,1)")  # fmt: skip
     p.add_argument("--rate", type=float, default=1000.0, help="sensor rate [Hz] (1000)")
     p.add_argument("--out", default="reproduction", help="output directory (./reproduction)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--params", help="params.json from `vke tune`: replaces that filter's model")
     p.set_defaults(run=run)
-
-
-def _offsets(text: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"offsets must be numbers like 0.1,0.3: {err}") from None
-    if not values:
-        raise argparse.ArgumentTypeError("give at least one offset")
-    return values
 
 
 def _fmt(value) -> str:

@@ -1,0 +1,190 @@
+"""`vke_jax.logs`: log validation (one broken file per rule) and the arrays API."""
+
+import csv
+
+import numpy as np
+import pytest
+
+from vke_jax.io import write_csv
+from vke_jax.logs import (
+    MIN_ROWS,
+    estimate,
+    estimate_csv,
+    log_initial_state,
+    output_columns,
+    required_columns,
+)
+
+COLUMNS = ["t", "delta", "omega_f", "omega_r", "r", "ax", "ay", "Tb"]
+
+
+def _good(rows=20):
+    t = 0.01 * np.arange(rows)
+    return {"t": t, "delta": np.full(rows, 0.02), "omega_f": np.full(rows, 75.0),
+            "omega_r": np.full(rows, 75.5), "r": np.full(rows, 0.05), "ax": np.full(rows, -1.0),
+            "ay": np.full(rows, 1.2), "Tb": np.full(rows, 100.0)}  # fmt: skip
+
+
+def _write(path, cols, *, replace=None):
+    """Write `cols` as CSV; `replace` = {(data row, column): text} puts raw text in cells."""
+    names = list(cols)
+    rows = [[repr(float(v)) for v in r] for r in np.column_stack([cols[n] for n in names])]
+    for (i, name), text in (replace or {}).items():
+        rows[i][names.index(name)] = text
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(names)
+        writer.writerows(rows)
+    return str(path)
+
+
+def _fails(tmp_path, cols, match, *, replace=None, filter="nd"):
+    path = _write(tmp_path / "log.csv", cols, replace=replace)
+    with pytest.raises(ValueError, match=match):
+        estimate_csv(path, str(tmp_path / "out.csv"), filter=filter)
+
+
+def test_missing_column_is_named(tmp_path):
+    cols = _good()
+    del cols["ay"]
+    _fails(tmp_path, cols, r"missing column\(s\) \['ay'\]")
+
+
+def test_ls_needs_the_brake_torque(tmp_path):
+    cols = _good()
+    del cols["Tb"]
+    _fails(tmp_path, cols, r"missing column\(s\) \['Tb'\]", filter="ls")
+
+
+def test_duplicate_column(tmp_path):
+    path = tmp_path / "log.csv"
+    path.write_text("t,delta,omega_f,omega_r,r,ax,ay,ax\n" + "0,0,75,75,0,0,0,0\n" * 20)
+    with pytest.raises(ValueError, match="column 'ax' appears twice"):
+        estimate_csv(str(path), str(tmp_path / "out.csv"))
+
+
+def test_non_numeric_cell_gives_the_line(tmp_path):
+    _fails(tmp_path, _good(), r"line 6: column 'ax' holds '1\.2 m/s2', not a number",
+           replace={(4, "ax"): "1.2 m/s2"})  # fmt: skip
+
+
+def test_non_increasing_time_gives_the_line(tmp_path):
+    cols = _good()
+    cols["t"][7] = cols["t"][6]
+    _fails(tmp_path, cols, r"line 9: time t = 0\.06 is not after .* strictly increasing")
+
+
+def test_empty_time_cell(tmp_path):
+    _fails(tmp_path, _good(), "line 4: the time t is empty", replace={(2, "t"): ""})
+
+
+def test_steer_angle_in_degrees(tmp_path):
+    cols = _good()
+    cols["delta"][3] = 2.9
+    _fails(tmp_path, cols, r"line 5: delta = 2\.9 is beyond .* looks like degrees")
+
+
+def test_wheel_speed_in_rpm(tmp_path):
+    cols = _good()
+    cols["omega_r"][:] = 720.0
+    _fails(tmp_path, cols, r"line 2: omega_r = 720\.0 rad/s .* looks like rpm")
+
+
+def test_yaw_rate_in_degrees_per_second(tmp_path):
+    cols = _good()
+    cols["r"][10] = 12.0
+    _fails(tmp_path, cols, r"line 12: yaw rate r = 12\.0 .* looks like deg/s")
+
+
+def test_too_few_rows(tmp_path):
+    _fails(tmp_path, _good(MIN_ROWS - 1), f"has {MIN_ROWS - 1} data rows; .* at least {MIN_ROWS}")
+
+
+def test_empty_file_and_missing_file(tmp_path):
+    path = tmp_path / "log.csv"
+    path.write_text("")
+    with pytest.raises(ValueError, match="is empty"):
+        estimate_csv(str(path), str(tmp_path / "out.csv"))
+    with pytest.raises(ValueError, match="does not exist"):
+        estimate_csv(str(tmp_path / "nope.csv"), str(tmp_path / "out.csv"))
+
+
+def test_short_row(tmp_path):
+    path = tmp_path / "log.csv"
+    path.write_text("t,delta,omega_f,omega_r,r,ax,ay\n" + "0,0,75,75,0,0,0\n" * 5 + "1,0,75\n")
+    with pytest.raises(ValueError, match="line 7 .* has 3 cells"):
+        estimate_csv(str(path), str(tmp_path / "out.csv"))
+
+
+def test_input_missing_in_the_first_row(tmp_path):
+    _fails(tmp_path, _good(), r"line 2: the input 'delta' is empty in the first row",
+           replace={(0, "delta"): ""})  # fmt: skip
+
+
+def test_standstill_start(tmp_path):
+    cols = _good()
+    cols["omega_f"][:] = cols["omega_r"][:] = 0.0
+    _fails(tmp_path, cols, "vx0 = 0.0 m/s .* must be > 0")
+
+
+def test_arrays_api_errors_name_the_row():
+    cols = _good()
+    cols["t"] = cols["t"].astype(object)
+    cols["t"][3] = "x"
+    with pytest.raises(ValueError, match="row 3: column 't' holds 'x'"):
+        estimate(cols)
+    with pytest.raises(ValueError, match="filter must be one of"):
+        estimate(_good(), filter="ukf")
+    with pytest.raises(ValueError, match="mapping of column name"):
+        estimate(np.zeros((20, 7)))
+
+
+def test_unit_check_can_be_switched_off():
+    cols = _good()
+    cols["r"][:] = 6.0
+    with pytest.raises(ValueError, match="deg/s"):
+        estimate(cols, filter="kinematic")
+    est = estimate(cols, filter="kinematic", check_units=False)
+    assert np.all(np.isfinite(est.column("vx")))
+
+
+def test_missing_inputs_are_held_and_missing_measurements_kept(tmp_path):
+    cols = _good()
+    cols["delta"] = 0.01 * np.arange(20)
+    cols["omega_f"][5:8] = np.nan
+    cols["delta"][9] = np.nan
+    cols["r"][4] = np.nan
+    est = estimate(cols, filter="kinematic")
+    held = dict(cols, omega_f=np.full(20, 75.0), delta=cols["delta"].copy())
+    held["delta"][9] = held["delta"][8]
+    ref = estimate(dict(held, r=np.where(np.isnan(cols["r"]), 0.05, cols["r"])),
+                   filter="kinematic")  # fmt: skip
+    np.testing.assert_array_equal(est.column("vx"), ref.column("vx"))
+    vy = est.column("vy")
+    assert np.isnan(vy[4]) and np.isfinite(np.delete(vy, 4)).all()
+    np.testing.assert_array_equal(np.delete(vy, 4), np.delete(ref.column("vy"), 4))
+    # The CSV path fills the same way (empty cells).
+    path = _write(tmp_path / "log.csv", cols)
+    info = estimate_csv(path, str(tmp_path / "out.csv"), filter="kinematic")
+    assert info["rows"] == 20
+    np.testing.assert_array_equal(info["kept"], est.table)
+
+
+def test_columns_and_initial_state():
+    assert required_columns("nd") == ("t", "delta", "omega_f", "omega_r", "r", "ax", "ay")
+    assert required_columns("ls")[-1] == "ay" and "Tb" in required_columns("ls")
+    assert output_columns("nd")[-2:] == ("lam", "lam_std")
+    assert len(output_columns("ls")) == 15
+    x0, P0 = log_initial_state("nd", {"omega_f": 70.0, "omega_r": 80.0, "r": 0.1}, Rw=0.3)
+    np.testing.assert_allclose(x0, [22.5, 0, 0.1, 0, 0, 0, 0, 1.0])
+    assert P0.shape == (8, 8) and P0[0, 0] == 1.0
+    x0, P0 = log_initial_state("ls", {"omega_f": 70.0, "omega_r": 80.0, "r": 0.1}, vx0=20.0)
+    assert x0.shape == (17,) and x0[0] == 20.0 and x0[3] == 70.0
+
+
+def test_write_csv_roundtrip_of_empty_cells(tmp_path):
+    # The log writer the tests use leaves NaN cells empty, which the reader takes as missing.
+    cols = _good()
+    cols["ax"][2] = np.nan
+    write_csv(str(tmp_path / "log.csv"), COLUMNS, np.column_stack([cols[c] for c in COLUMNS]))
+    assert ",," in (tmp_path / "log.csv").read_text().splitlines()[3]

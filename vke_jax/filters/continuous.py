@@ -1,0 +1,347 @@
+"""The continuous-time (Kalman-Bucy) EKF of the thesis, eqs (47)-(49) and (59)-(61).
+
+`run_filter` (the package default) is continuous-discrete: it predicts between samples and
+updates at each sample. This module is the thesis' own form, kept for parity (MODEL.md
+section 7): one ODE for the estimate and its covariance,
+
+    x_hat' = f(x_hat, u) + K (z - h(x_hat, u)),     K = P H^T Rc^-1,
+    P'     = A P + P A^T + L Q L^T - K Rc K^T,       (K Rc K^T = P H^T Rc^-1 H P)
+
+(eqs (49), (61) with the erratum K R K^-1 -> K R K^T), integrated by an adaptive diffrax
+solver over the whole record. The ODE state is the concatenation [x_hat, vec(P)].
+
+Sampled signals. Between samples z and u are held (zero-order hold). The interval
+(t_k, t_{k+1}] assimilates sample k+1 (z_{k+1} with h(., u_{k+1})) while the dynamics use
+u_k, the pairing `run_filter` uses (its prediction holds u_k, its update at t_{k+1} uses
+z_{k+1}, u_{k+1}), so the two agree to O(dt). The sample times are the controller's
+`jump_ts`: no step straddles a sample, and the solver restarts on the right side of each.
+
+Noise densities. R is the model's per-sample covariance. A discrete white sequence of
+variance R at interval dt has the same low-frequency power spectral density as continuous
+white noise of density R dt (both give the same variance, R dt / T, of a T-second average),
+so the filter uses Rc = R dt, dt the current sample interval. A measured input's noise
+(`model.input_noise`, held over dt) likewise enters as densities: D Sigma_u D^T dt in Rc and
+B Sigma_u B^T dt in the process noise (`run_filter` adds B Sigma_u B^T dt^2 per interval).
+
+Stiffness. P0 = 1e6 against Rc = 1e-5 * 1e-3 makes the start extremely stiff: the
+covariance collapses like P(t) ~ Rc / (H^2 t) from t0 ~ Rc / (H^2 P0) ~ 1e-14 s, and the
+gain's rate K H ~ 1/t. That transient is self-similar: an explicit solver follows it with
+steps ~ t that grow geometrically (tens of steps from 1e-14 s to 1e-4 s), and afterwards
+the closed loop's rate is ~ 2 sqrt(Q/Rc) H ~ 1e4 /s, so the explicit stability limit is a
+few steps per 1 ms sample interval, which the hold forces anyway. An implicit solver
+(`diffrax.Kvaerno5`) needs the Jacobian of the (n + n^2)-state field and an LU per step
+(n = 17: 306 x 306), one to two orders of magnitude dearer per step for no fewer steps. So the
+default is the explicit `diffrax.Dopri5` (the Dormand-Prince pair of MATLAB's ode45, as the
+thesis used) with a max-norm error (ode45's per-component test), which keeps Table 3
+comparable. With `form="information"` the filter integrates Y = P^-1 instead,
+
+    Y' = -Y A - A^T Y - Y G Y + H^T Rc^-1 H,
+
+whose start is not stiff at all (Y grows linearly from 1e-6 I) and whose tolerance acts on
+the well-determined directions (large Y), where the covariance form's absolute tolerance
+8e-4 is larger than the small variances (e.g. P_rr ~ 3e-5) it should control.
+
+Batching. `run_continuous_filter` `jit`s and `vmap`s. A vmapped adaptive solve is one
+while-loop: every run takes a step per iteration until the slowest run has finished, so a
+batch costs (most steps of any run) x (batch) lanes of work, not the sum of the runs' steps.
+"""
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from .._linalg import cho_solve_unrolled, cholesky_unrolled, logdet_from_cholesky, symmetrize
+from .._types import Array, ArrayLike, Bool, Float, Int, ScalarLike
+from .ekf import AbstractDesignModel, FilterResult, _check_run_inputs
+
+FORMS = ("covariance", "information")
+
+
+class ContinuousStats(eqx.Module):
+    """Step statistics and outcome of one continuous-time filter solve (cf. Table 3).
+
+    Attributes:
+        num_steps: steps attempted. num_accepted, num_rejected: accepted / rejected steps.
+        min_step, mean_step: smallest and mean accepted step [s] (NaN when not recorded;
+            steps clipped at a sample time count like any other).
+        success: whether the solve reached the final time.
+        result: diffrax's result code (0 = success); `failure_message` says what it means.
+    """
+
+    num_steps: Int[Array, ""]
+    num_accepted: Int[Array, ""]
+    num_rejected: Int[Array, ""]
+    min_step: Float[Array, ""]
+    mean_step: Float[Array, ""]
+    success: Bool[Array, ""]
+    result: Int[Array, ""]
+
+
+def failure_message(code: int) -> str:
+    """diffrax's explanation of a result code of `ContinuousStats.result`."""
+    messages = diffrax.RESULTS._index_to_message
+    code = int(code)
+    if 0 <= code < len(messages):
+        return messages[code] or "success"
+    return f"unknown diffrax result code {code}"
+
+
+class ContinuousSolveError(RuntimeError):
+    """Raised by `check_solves` when some continuous-time filter solves failed."""
+
+
+def check_solves(stats: ContinuousStats, *, labels=None) -> None:
+    """Raise `ContinuousSolveError` naming every failed run (any batch shape) and why.
+
+    Args:
+        stats: the stats of one run or of a vmapped batch.
+        labels: optional callable index-tuple -> str naming a run (e.g. offset and seed).
+
+    Raises:
+        ContinuousSolveError: when any run did not reach the final time.
+    """
+    success = np.asarray(stats.success)
+    if success.all():
+        return
+    codes = np.broadcast_to(np.asarray(stats.result), success.shape)
+    steps = np.broadcast_to(np.asarray(stats.num_steps), success.shape)
+    lines = []
+    for idx in zip(*np.nonzero(~success), strict=True) if success.ndim else [()]:
+        name = labels(idx) if labels is not None else (f"run {idx}" if idx else "the run")
+        lines.append(f"{name}: {failure_message(codes[idx])} (after {int(steps[idx])} steps)")
+    raise ContinuousSolveError(
+        f"{len(lines)} of {max(success.size, 1)} continuous-time filter solves failed:\n  "
+        + "\n  ".join(lines)
+        + "\nIncrease max_steps, loosen rtol/atol, or use form='information'."
+    )
+
+
+def _step_time(t, y, args):
+    # Module-level (not a lambda) so diffeqsolve's cache does not recompile per call.
+    return t
+
+
+def _pieces(model, x, u_dyn, u_meas, z, dt):
+    """f, A, G, masked innovation, masked H and the masked density Rc on one interval."""
+    present = jnp.isfinite(z)
+    mask = present.astype(x.dtype)
+    pair = mask[:, None] * mask[None, :]
+    fx = model.dynamics(x, u_dyn)
+    A = jax.jacfwd(model.dynamics)(x, u_dyn)
+    L = model.noise_input(x, u_dyn)
+    G = L @ model.process_noise() @ L.T
+    R = model.measurement_noise()
+    Sigma_u = model.input_noise()
+    if Sigma_u is not None:
+        B = jax.jacfwd(model.dynamics, argnums=1)(x, u_dyn)
+        G = G + dt * (B @ Sigma_u @ B.T)
+        D = jax.jacfwd(model.measurement, argnums=1)(x, u_meas)
+        R = R + D @ Sigma_u @ D.T
+    # A missing entry: zero H row and innovation, a unit decoupled Rc entry (no information).
+    Rc = (R * dt) * pair + jnp.diag(1.0 - mask)
+    innovation = (jnp.where(present, z, 0.0) - model.measurement(x, u_meas)) * mask
+    H = jax.jacfwd(model.measurement)(x, u_meas) * mask[:, None]
+    return fx, A, G, innovation, H, Rc
+
+
+def _healthy(model, x, P):
+    return (
+        jnp.all(jnp.isfinite(x))
+        & jnp.all(jnp.isfinite(P))
+        & jnp.all(jnp.diagonal(P) > 0)
+        & model.is_plausible(x)
+    )
+
+
+def _vector_field(t, y, args):
+    model, ts, us, zs, form = args
+    n = len(model.state_names)
+    # Interval (t_{j-1}, t_j]; with jump_ts at the samples a step ends just before t_j and
+    # the next starts just after it, so `side="left"` picks the right interval.
+    j = jnp.clip(jnp.searchsorted(ts, t, side="left"), 1, ts.shape[0] - 1)
+    dt = ts[j] - ts[j - 1]
+    x, M = y[:n], y[n:].reshape(n, n)
+    fx, A, G, innovation, H, Rc = _pieces(model, x, us[j - 1], us[j], zs[j], dt)
+    chol_R = cholesky_unrolled(Rc)
+    if form == "covariance":
+        P = M
+        K = cho_solve_unrolled(chol_R, H @ P).T
+        x_dot = fx + K @ innovation
+        AP = A @ P
+        M_dot = symmetrize(AP + AP.T + G - K @ Rc @ K.T)
+        healthy = _healthy(model, x, P)
+    else:
+        Y = M
+        chol_Y = cholesky_unrolled(Y)
+        x_dot = fx + cho_solve_unrolled(chol_Y, H.T @ cho_solve_unrolled(chol_R, innovation[:, None]))[:, 0]
+        YA = Y @ A
+        M_dot = symmetrize(-YA - YA.T - Y @ G @ Y + H.T @ cho_solve_unrolled(chol_R, H))
+        healthy = _healthy(model, x, Y) & jnp.all(jnp.isfinite(chol_Y))
+    dy = jnp.concatenate([x_dot, M_dot.reshape(-1)])
+    # An implausible or broken estimate freezes (and is flagged after the solve) instead of
+    # feeding NaNs to the step-size controller.
+    return jnp.where(healthy, dy, 0.0)
+
+
+def run_continuous_filter(
+    model: AbstractDesignModel,
+    x0: Float[ArrayLike, " n"],
+    P0: Float[ArrayLike, "n n"],
+    ts: Float[ArrayLike, " T"],
+    us: Float[ArrayLike, "T p"],
+    zs: Float[ArrayLike, "T m"],
+    *,
+    rtol: ScalarLike = 8e-4,
+    atol: ScalarLike = 8e-4,
+    solver: diffrax.AbstractAdaptiveSolver | None = None,
+    form: str = "information",
+    max_steps: int = 100_000,
+    record_steps: bool = True,
+    full_covariance: bool = False,
+) -> tuple[FilterResult, ContinuousStats]:
+    """Run the continuous-time (Kalman-Bucy) EKF, eqs (47)-(49)/(59)-(61), over one record.
+
+    The prior (x0, P0) is the estimate at ts[0] (the first sample's z is not used); the ODE
+    is integrated to ts[-1] and saved at every sample time. See the module docstring for
+    the hold, the density Rc = R dt and the solver choice. `jit` and `vmap` freely; the solve
+    never raises (diffrax `throw=False`): a failed run is flagged (`stats.success`,
+    `stats.result`, `result.diverged`) and holds its last good estimate; call
+    `check_solves(stats)` for an error naming the failed runs.
+
+    Args:
+        model: the design model. x0: (n,) prior mean. P0: (n, n) prior covariance.
+        ts: (T,) strictly increasing sample times [s], T >= 2. us: (T, p) inputs.
+        zs: (T, m) measurements (NaN = missing).
+        rtol, atol: the solver's tolerances (thesis: 8e-4, ode45's RelTol = AbsTol).
+        solver: a diffrax adaptive solver (default `diffrax.Dopri5()`, ode45's pair).
+        form: "information" (integrate Y = P^-1; the default: it copes with the thesis'
+            P0 = 1e6 at the thesis' tolerances) or "covariance" (integrate P as the thesis
+            does; with Rc = R dt it loses definiteness in the start transient at 8e-4 and
+            needs rtol = atol ~ 1e-6, see the module docstring).
+        max_steps: the solver's step budget.
+        record_steps: record step times for `min_step` (max_steps floats of memory per run).
+        full_covariance: also return P at every sample.
+
+    Returns:
+        (FilterResult at the sample times, ContinuousStats). The innovation, S = H P H^T + R,
+        NIS and log-likelihood are evaluated at the estimate at each sample (a residual, not
+        a one-step-ahead innovation).
+
+    Example:
+        >>> result, stats = run_continuous_filter(model, x0, P0, ts, us, zs)  # doctest: +SKIP
+        >>> check_solves(stats)  # doctest: +SKIP
+    """
+    if form not in FORMS:
+        raise ValueError(f"form must be one of {FORMS}, got {form!r}.")
+    if np.shape(ts)[:1] and np.shape(ts)[0] < 2:
+        raise ValueError("the continuous-time filter needs at least 2 sample times.")
+    _check_run_inputs(model, x0, P0, ts, us, zs)
+    ts = jnp.asarray(ts, float)
+    x0 = jnp.asarray(x0, float)
+    P0 = jnp.asarray(P0, float)
+    us = jnp.asarray(us, float)
+    zs = jnp.asarray(zs, float)
+    n, T = x0.shape[0], ts.shape[0]
+    solver = diffrax.Dopri5() if solver is None else solver
+
+    M0 = P0 if form == "covariance" else jnp.linalg.inv(P0)
+    y0 = jnp.concatenate([x0, symmetrize(M0).reshape(-1)])
+    controller = diffrax.ClipStepSizeController(
+        diffrax.PIDController(rtol=rtol, atol=atol, norm=optx.max_norm),
+        jump_ts=ts[1:-1] if T > 2 else None,
+    )
+    subs = [diffrax.SubSaveAt(ts=ts)]
+    if record_steps:
+        subs.append(diffrax.SubSaveAt(steps=True, fn=_step_time))
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_vector_field),
+        solver,
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=None,
+        y0=y0,
+        args=(model, ts, us, zs, form),
+        saveat=diffrax.SaveAt(subs=subs),
+        stepsize_controller=controller,
+        max_steps=max_steps,
+        throw=False,
+    )
+    ys = sol.ys[0]
+    xs, Ms = ys[:, :n], ys[:, n:].reshape(T, n, n)
+    if form == "covariance":
+        Ps = jax.vmap(symmetrize)(Ms)
+    else:
+        finite = jnp.all(jnp.isfinite(Ms), axis=(1, 2))
+        safe = jnp.where(finite[:, None, None], Ms, jnp.eye(n, dtype=Ms.dtype))
+        Ps = jnp.where(finite[:, None, None], jax.vmap(lambda Y: symmetrize(jnp.linalg.inv(Y)))(safe), jnp.nan)
+
+    healthy = jax.vmap(lambda x, P: _healthy(model, x, P))(xs, Ps)
+    success = sol.result == diffrax.RESULTS.successful
+    first_bad = jnp.where(jnp.all(healthy), T, jnp.argmin(healthy)).astype(jnp.int32)
+    diverged = ~success | (first_bad < T)
+    # From the first bad sample on, hold the last good estimate (the prior if none).
+    keep = jnp.arange(T) < first_bad
+    last = jnp.maximum(first_bad - 1, 0)
+    x_good = jnp.where(first_bad > 0, xs[last], x0)
+    P_good = jnp.where(first_bad > 0, Ps[last], P0)
+    xs = jnp.where(keep[:, None], xs, x_good)
+    Ps = jnp.where(keep[:, None, None], Ps, P_good)
+
+    def emit(x, P, u, z):
+        y = model.outputs(x, u)
+        J = jax.jacfwd(model.outputs)(x, u)
+        y_std = jnp.sqrt(jnp.maximum(jnp.einsum("kn,nm,km->k", J, P, J), 0.0))
+        present = jnp.isfinite(z)
+        mask = present.astype(x.dtype)
+        R = model.measurement_noise()
+        Sigma_u = model.input_noise()
+        if Sigma_u is not None:
+            D = jax.jacfwd(model.measurement, argnums=1)(x, u)
+            R = R + D @ Sigma_u @ D.T
+        H = jax.jacfwd(model.measurement)(x, u) * mask[:, None]
+        S = symmetrize(H @ P @ H.T + R * (mask[:, None] * mask[None, :]) + jnp.diag(1.0 - mask))
+        innov = (jnp.where(present, z, 0.0) - model.measurement(x, u)) * mask
+        chol = cholesky_unrolled(S)
+        nis = innov @ cho_solve_unrolled(chol, innov[:, None])[:, 0]
+        loglik = -0.5 * (nis + logdet_from_cholesky(chol) + jnp.sum(mask) * jnp.log(2.0 * jnp.pi))
+        return y, y_std, innov, S, loglik, nis, jnp.sum(present.astype(jnp.int32))
+
+    y, y_std, innov, S, loglik, nis, count = jax.vmap(emit)(xs, Ps, us, zs)
+    result = FilterResult(
+        ts=ts,
+        x=xs,
+        P_diag=jnp.diagonal(Ps, axis1=1, axis2=2),
+        P=Ps if full_covariance else None,
+        outputs=y,
+        outputs_std=y_std,
+        innovation=innov,
+        innovation_cov=S,
+        loglik=loglik,
+        nis=nis,
+        num_measured=count,
+        diverged=diverged,
+        diverged_index=jnp.where(diverged, jnp.minimum(first_bad, T - 1), T).astype(jnp.int32),
+    )
+    num_accepted = sol.stats["num_accepted_steps"]
+    if record_steps:
+        ends = sol.ys[1]
+        sizes = ends - jnp.concatenate([ts[:1], ends[:-1]])
+        # A step clipped to end a hair before a sample time leaves a sliver of a few ulp of t
+        # (the jump restarts at nextafter): rounding, not the solver's choice; not counted.
+        sliver = sizes <= 16.0 * jnp.finfo(sizes.dtype).eps * jnp.abs(ends)
+        min_step = jnp.min(jnp.where(jnp.isfinite(sizes) & ~sliver, sizes, jnp.inf))
+    else:
+        min_step = jnp.full((), jnp.nan)
+    stats = ContinuousStats(
+        num_steps=sol.stats["num_steps"],
+        num_accepted=num_accepted,
+        num_rejected=sol.stats["num_rejected_steps"],
+        min_step=min_step,
+        mean_step=(ts[-1] - ts[0]) / jnp.maximum(num_accepted, 1),
+        success=success,
+        result=jnp.asarray(sol.result._value, jnp.int32),
+    )
+    return result, stats
