@@ -78,8 +78,8 @@ def test_round_trip_matches_the_in_memory_filter(log, nd_cli):
     data = nd_cli["data"]
     assert data.shape[0] == cols["t"].shape[0] > 2000
     np.testing.assert_array_equal(data[:, 0], cols["t"])
-    expected = np.column_stack([np.asarray(ref.outputs[:, :7]), np.asarray(ref.outputs_std[:, :7]),
-                                np.asarray(ref.outputs[:, 7:]), np.asarray(ref.outputs_std[:, 7:])])  # fmt: skip
+    y, s = np.asarray(ref.outputs), np.asarray(ref.outputs_std)
+    expected = np.column_stack([y[:, :7], s[:, :7], y[:, 7:], s[:, 7:]])
     # The CLI ran in three chunks carrying (x, P); the reference in one run.
     np.testing.assert_allclose(data[:, 1:], expected, rtol=1e-10, atol=1e-10)
 

@@ -172,3 +172,47 @@ def test_early_stopping():
     result = fit(params, trainables, lambda p, b: jnp.asarray(1.0) + 0.0 * p["a"], None,
                  steps=50, patience=3, progress=False)  # fmt: skip
     assert result.steps == 4 and "early" in result.message
+
+
+@pytest.mark.slow
+def test_nd_burckhardt_shape_recovered_by_nll(thesis_traj_250):
+    """Demonstration 2 at a small size: from c1=0.8, c2=20, c3=0.3, NLL alone (no truth)."""
+    import equinox as eqx
+
+    traj = thesis_traj_250
+    train = _batch(traj, [0, 1])
+    model = vk.default_nd_model()
+    wrong = eqx.tree_at(lambda m: (m.tire.c1, m.tire.c2, m.tire.c3), model, (0.8, 20.0, 0.3))
+    result = fit(wrong, preset_trainables("nd", ["burckhardt"]), make_loss("nll", "nd"), train,
+                 learning_rate=0.1, steps=80, progress=False)  # fmt: skip
+    assert result.ok
+    tire = result.params.tire
+    s = np.linspace(0.0, 0.3, 301)
+    mu = np.asarray(vk.burckhardt_mu(jnp.asarray(s), tire))
+    true = np.asarray(vk.burckhardt_mu(jnp.asarray(s), vk.BurckhardtParams()))
+    start = np.asarray(vk.burckhardt_mu(jnp.asarray(s), wrong.tire))
+    error = np.abs(mu / mu.max() - true / true.max()).max()
+    error_start = np.abs(start / start.max() - true / true.max()).max()
+    assert error < 0.05 and error < error_start, (error, error_start)
+    assert abs(float(tire.c2) - 26.0) < abs(20.0 - 26.0)
+
+
+@pytest.mark.slow
+def test_nd_lambda_noise_tuned_by_nll_follows_the_drop_faster(thesis_traj_250):
+    """Demonstration 3 at a small size: NLL raises q_lambda; lambda reaches the new level
+    after the 0.6 s drop sooner than with the thesis' Q = 0."""
+    from vke_jax.consistency import friction_recovery_time
+
+    traj = thesis_traj_250
+    train, test = _batch(traj, [0, 1]), _batch(traj, [1000, 1001])
+    model = vk.default_nd_model(q_lambda=1e-4)
+    result = fit(model, preset_trainables("nd", ["lambda-noise"]), make_loss("nll", "nd"),
+                 train, learning_rate=0.3, steps=20, progress=False)  # fmt: skip
+    assert float(result.params.Q[7, 7]) > 10 * 1e-4
+
+    def recovery(m):
+        lam = jax.jit(jax.vmap(lambda z, e: vk.run_nd(traj, z, e, model=m).lam))(test.z, test.e)
+        return np.array([float(friction_recovery_time(traj.ts, x, traj.lam)) for x in lam])
+
+    tuned, frozen = recovery(result.params), recovery(vk.default_nd_model(q_lambda=0.0))
+    assert np.all(np.isfinite(tuned)) and np.all(tuned < np.nan_to_num(frozen, nan=np.inf))

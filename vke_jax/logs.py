@@ -11,6 +11,7 @@ columns in any order (extra columns ignored):
 - ``Tb`` [N m] brake torque, only for the LS filter (an input).
 
 An empty cell (or NaN) in a measurement column is a missing measurement: the filter skips it.
+Blank lines (every cell empty) are skipped.
 An input cannot be missing: an empty input cell holds the last present value of that input
 (zero-order hold, as the filter holds inputs between samples); an input missing in the first
 row is an error. Inputs: ``delta`` and ``Tb`` (LS); ``delta``, ``omega_f``, ``omega_r`` (ND,
@@ -111,9 +112,9 @@ class _Validator:
         if bad.size:
             i = int(bad[0]) + (0 if self.last_t is not None else 1)
             raise ValueError(
-                f"{self.where(start + i)}: time t = {float(t[i])!r} is not after the previous row's "
-                f"t = {float((prev[bad[0]]))!r}; t must be strictly increasing (sort the log, drop "
-                "duplicate rows)."
+                f"{self.where(start + i)}: time t = {float(t[i])!r} is not after the previous "
+                f"row's t = {float(prev[bad[0]])!r}; t must be strictly increasing (sort the log, "
+                "drop duplicate rows)."
             )
         out = dict(cols)
         for c in INPUT_COLUMNS[self.kind]:
@@ -226,7 +227,7 @@ def _csv_blocks(path: str, needed, chunk_rows: int) -> Iterator[dict[str, np.nda
             for row in reader:
                 line += 1
                 if not row or all(not cell.strip() for cell in row):
-                    raise ValueError(f"line {line} of {path!r} is empty; remove it.")
+                    continue  # a blank line (e.g. at the end of the file) carries nothing
                 if len(row) < width:
                     raise ValueError(
                         f"line {line} of {path!r} has {len(row)} cells, fewer than the header says."

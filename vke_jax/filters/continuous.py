@@ -23,23 +23,28 @@ so the filter uses Rc = R dt, dt the current sample interval. A measured input's
 (`model.input_noise`, held over dt) likewise enters as densities: D Sigma_u D^T dt in Rc and
 B Sigma_u B^T dt in the process noise (`run_filter` adds B Sigma_u B^T dt^2 per interval).
 
-Stiffness. P0 = 1e6 against Rc = 1e-5 * 1e-3 makes the start extremely stiff: the
-covariance collapses like P(t) ~ Rc / (H^2 t) from t0 ~ Rc / (H^2 P0) ~ 1e-14 s, and the
-gain's rate K H ~ 1/t. That transient is self-similar: an explicit solver follows it with
-steps ~ t that grow geometrically (tens of steps from 1e-14 s to 1e-4 s), and afterwards
-the closed loop's rate is ~ 2 sqrt(Q/Rc) H ~ 1e4 /s, so the explicit stability limit is a
-few steps per 1 ms sample interval, which the hold forces anyway. An implicit solver
+Stiffness and the solver. P0 = 1e6 against Rc = 1e-5 * 1e-3 makes the start extremely
+stiff: the covariance collapses like P(t) ~ Rc / (H^2 t) from t0 ~ Rc / (H^2 P0) ~ 1e-14 s,
+and the gain's rate K H ~ 1/t. That transient is self-similar: an explicit solver follows it
+with steps ~ t that grow geometrically (tens of steps from 1e-14 s to 1e-4 s); afterwards
+the closed loop's rate is ~ 2 sqrt(Q/Rc) H ~ 1e4 /s, within the explicit stability limit at
+the few steps per 1 ms sample that the hold forces anyway. An implicit solver
 (`diffrax.Kvaerno5`) needs the Jacobian of the (n + n^2)-state field and an LU per step
-(n = 17: 306 x 306), one to two orders of magnitude dearer per step for no fewer steps. So the
-default is the explicit `diffrax.Dopri5` (the Dormand-Prince pair of MATLAB's ode45, as the
-thesis used) with a max-norm error (ode45's per-component test), which keeps Table 3
-comparable. With `form="information"` the filter integrates Y = P^-1 instead,
+(n = 17: 306 x 306); on the LS filter it did not finish a 50-sample record in two CPU
+minutes, for no fewer steps. So the default solver is the explicit `diffrax.Dopri5` (the
+Dormand-Prince pair of MATLAB's ode45, which the thesis used) with a max-norm error test
+(ode45's per-component test), which keeps Table 3 comparable.
 
-    Y' = -Y A - A^T Y - Y G Y + H^T Rc^-1 H,
+What does fail is the covariance form at the thesis' tolerance: atol = 8e-4 exceeds the
+small variances it should control (P_rr ~ 3e-5), the start transient overshoots, P loses
+definiteness and the filter diverges at the first sample (LS and ND); it needs
+rtol = atol ~ 1e-6. The default `form="information"` integrates Y = P^-1 instead,
 
-whose start is not stiff at all (Y grows linearly from 1e-6 I) and whose tolerance acts on
-the well-determined directions (large Y), where the covariance form's absolute tolerance
-8e-4 is larger than the small variances (e.g. P_rr ~ 3e-5) it should control.
+    Y' = -Y A - A^T Y - Y G Y + H^T Rc^-1 H,     x_hat' = f + Y^-1 H^T Rc^-1 (z - h),
+
+whose start is not stiff at all (Y grows linearly from 1e-6 I), and whose relative
+tolerance acts on the well-determined directions (large Y). Both forms solve the same
+Riccati equation (a test checks both against the continuous algebraic Riccati equation).
 
 Batching. `run_continuous_filter` `jit`s and `vmap`s. A vmapped adaptive solve is one
 while-loop: every run takes a step per iteration until the slowest run has finished, so a
@@ -80,7 +85,7 @@ class ContinuousStats(eqx.Module):
     result: Int[Array, ""]
 
 
-def failure_message(code: int) -> str:
+def failure_message(code) -> str:
     """diffrax's explanation of a result code of `ContinuousStats.result`."""
     messages = diffrax.RESULTS._index_to_message
     code = int(code)
@@ -110,6 +115,7 @@ def check_solves(stats: ContinuousStats, *, labels=None) -> None:
     steps = np.broadcast_to(np.asarray(stats.num_steps), success.shape)
     lines = []
     for idx in zip(*np.nonzero(~success), strict=True) if success.ndim else [()]:
+        idx = tuple(int(i) for i in idx)
         name = labels(idx) if labels is not None else (f"run {idx}" if idx else "the run")
         lines.append(f"{name}: {failure_message(codes[idx])} (after {int(steps[idx])} steps)")
     raise ContinuousSolveError(
@@ -157,7 +163,7 @@ def _healthy(model, x, P):
 
 
 def _vector_field(t, y, args):
-    model, ts, us, zs, form = args
+    model, ts, us, zs, form, scale = args
     n = len(model.state_names)
     # Interval (t_{j-1}, t_j]; with jump_ts at the samples a step ends just before t_j and
     # the next starts just after it, so `side="left"` picks the right interval.
@@ -174,16 +180,25 @@ def _vector_field(t, y, args):
         M_dot = symmetrize(AP + AP.T + G - K @ Rc @ K.T)
         healthy = _healthy(model, x, P)
     else:
-        Y = M
+        # M = scale * Y, scale_ij = s_i s_j with s = sqrt(diag P0) (see run_continuous_filter).
+        Y = M / scale
         chol_Y = cholesky_unrolled(Y)
-        x_dot = fx + cho_solve_unrolled(chol_Y, H.T @ cho_solve_unrolled(chol_R, innovation[:, None]))[:, 0]
+        x_dot = (
+            fx
+            + cho_solve_unrolled(chol_Y, H.T @ cho_solve_unrolled(chol_R, innovation[:, None]))[
+                :, 0
+            ]
+        )
         YA = Y @ A
-        M_dot = symmetrize(-YA - YA.T - Y @ G @ Y + H.T @ cho_solve_unrolled(chol_R, H))
+        Y_dot = -YA - YA.T - Y @ G @ Y + H.T @ cho_solve_unrolled(chol_R, H)
+        M_dot = symmetrize(Y_dot * scale)
         healthy = _healthy(model, x, Y) & jnp.all(jnp.isfinite(chol_Y))
     dy = jnp.concatenate([x_dot, M_dot.reshape(-1)])
-    # An implausible or broken estimate freezes (and is flagged after the solve) instead of
-    # feeding NaNs to the step-size controller.
-    return jnp.where(healthy, dy, 0.0)
+    # A stage outside the model's range (an explicit step overshooting the start transient)
+    # gets an infinite derivative: the step's error is infinite and the controller rejects
+    # it and retries smaller. A run that truly diverges then exhausts max_steps and is
+    # reported as failed (see `check_solves`), never as NaNs.
+    return jnp.where(healthy, dy, jnp.inf)
 
 
 def run_continuous_filter(
@@ -247,7 +262,13 @@ def run_continuous_filter(
     n, T = x0.shape[0], ts.shape[0]
     solver = diffrax.Dopri5() if solver is None else solver
 
-    M0 = P0 if form == "covariance" else jnp.linalg.inv(P0)
+    # The information form integrates Y = P^-1 normalised by the prior, M_ij = s_i s_j Y_ij
+    # with s = sqrt(diag P0) (M0 = the inverse correlation, I for a diagonal P0): the
+    # absolute tolerance then means "relative to the prior's information", not 8e-4 against
+    # a Y of 1e-6 (which left the start uncontrolled and let Y turn indefinite).
+    s = jnp.sqrt(jnp.diagonal(P0))
+    scale = jnp.outer(s, s) if form == "information" else jnp.ones((n, n), P0.dtype)
+    M0 = P0 if form == "covariance" else jnp.linalg.inv(P0) * scale
     y0 = jnp.concatenate([x0, symmetrize(M0).reshape(-1)])
     controller = diffrax.ClipStepSizeController(
         diffrax.PIDController(rtol=rtol, atol=atol, norm=optx.max_norm),
@@ -263,7 +284,7 @@ def run_continuous_filter(
         t1=ts[-1],
         dt0=None,
         y0=y0,
-        args=(model, ts, us, zs, form),
+        args=(model, ts, us, zs, form, scale),
         saveat=diffrax.SaveAt(subs=subs),
         stepsize_controller=controller,
         max_steps=max_steps,
@@ -276,14 +297,18 @@ def run_continuous_filter(
     else:
         finite = jnp.all(jnp.isfinite(Ms), axis=(1, 2))
         safe = jnp.where(finite[:, None, None], Ms, jnp.eye(n, dtype=Ms.dtype))
-        Ps = jnp.where(finite[:, None, None], jax.vmap(lambda Y: symmetrize(jnp.linalg.inv(Y)))(safe), jnp.nan)
+        Ps = jnp.where(
+            finite[:, None, None],
+            jax.vmap(lambda M: symmetrize(jnp.linalg.inv(M)) * scale)(safe),
+            jnp.nan,
+        )
 
     healthy = jax.vmap(lambda x, P: _healthy(model, x, P))(xs, Ps)
     success = sol.result == diffrax.RESULTS.successful
     first_bad = jnp.where(jnp.all(healthy), T, jnp.argmin(healthy)).astype(jnp.int32)
     diverged = ~success | (first_bad < T)
     # From the first bad sample on, hold the last good estimate (the prior if none).
-    keep = jnp.arange(T) < first_bad
+    keep = jnp.arange(T, dtype=jnp.int32) < first_bad
     last = jnp.maximum(first_bad - 1, 0)
     x_good = jnp.where(first_bad > 0, xs[last], x0)
     P_good = jnp.where(first_bad > 0, Ps[last], P0)
@@ -345,3 +370,50 @@ def run_continuous_filter(
         result=jnp.asarray(sol.result._value, jnp.int32),
     )
     return result, stats
+
+
+def continuous_estimates(
+    traj,
+    z: Float[Array, "T 5"],
+    e: ScalarLike,
+    ls_model,
+    nd_model,
+    nd_thesis,
+    *,
+    rtol: ScalarLike = 8e-4,
+    atol: ScalarLike = 8e-4,
+    max_steps: int = 100_000,
+) -> tuple[dict, dict]:
+    """The LS, ND and thesis-ND estimators of `reproduction._estimate_all` in continuous mode.
+
+    Same priors as `estimators.run_ls` / `run_nd` (the ND with `DEFAULT_ND_SUSPENSION_P0`,
+    the thesis ND with P0 = 1e6 I); `form="information"`, `Dopri5`.
+
+    Returns:
+        ({"ls" | "nd" | "nd_thesis": (estimate (T, 7), std (T, 7), lam (T,), diverged)},
+         {same keys: ContinuousStats}): the tuples `_estimate_all` builds, and the stats
+        for `check_solves`.
+    """
+    # Imported here: `estimators` sits above `filters` (it imports this package).
+    from ..estimators import DEFAULT_ND_SUSPENSION_P0
+    from .linear_stochastic import ls_initial_state
+    from .nonlinear_deterministic import nd_initial_state
+
+    solve = {"rtol": rtol, "atol": atol, "max_steps": max_steps}
+    runs, stats = {}, {}
+    u, y = ls_model.signals(traj.inputs[:, 0], traj.inputs[:, 1], z)
+    x0, P0 = ls_initial_state(
+        e, vx0=traj.states[0, 0], omega_f0=traj.states[0, 3], omega_r0=traj.states[0, 4],
+        Rw=ls_model.vehicle.Rw,
+    )  # fmt: skip
+    r, stats["ls"] = run_continuous_filter(ls_model, x0, P0, traj.ts, u, y, **solve)
+    runs["ls"] = (r.outputs, r.outputs_std, jnp.full(traj.ts.shape, jnp.nan), r.diverged)
+    for name, model, sus in (
+        ("nd", nd_model, DEFAULT_ND_SUSPENSION_P0),
+        ("nd_thesis", nd_thesis, None),
+    ):
+        u, y = model.signals(traj.inputs[:, 0], None, z)
+        x0, P0 = nd_initial_state(e, vx0=traj.states[0, 0], suspension_P0=sus)
+        r, stats[name] = run_continuous_filter(model, x0, P0, traj.ts, u, y, **solve)
+        runs[name] = (r.outputs[:, :7], r.outputs_std[:, :7], r.outputs[:, 7], r.diverged)
+    return runs, stats
