@@ -125,6 +125,14 @@ def check_solves(stats: ContinuousStats, *, labels=None) -> None:
     )
 
 
+def _error_norm(error):
+    # ode45's per-component (max) test. A step through an undefined region (an infinite
+    # stage derivative, see `_vector_field`) has a NaN error; diffrax would then propose a
+    # NaN step and stall, so it counts as infinite: rejected, and the step shrinks.
+    value = optx.max_norm(error)
+    return jnp.where(jnp.isnan(value), jnp.inf, value)
+
+
 def _step_time(t, y, args):
     # Module-level (not a lambda) so diffeqsolve's cache does not recompile per call.
     return t
@@ -271,7 +279,7 @@ def run_continuous_filter(
     M0 = P0 if form == "covariance" else jnp.linalg.inv(P0) * scale
     y0 = jnp.concatenate([x0, symmetrize(M0).reshape(-1)])
     controller = diffrax.ClipStepSizeController(
-        diffrax.PIDController(rtol=rtol, atol=atol, norm=optx.max_norm),
+        diffrax.PIDController(rtol=rtol, atol=atol, norm=_error_norm),
         jump_ts=ts[1:-1] if T > 2 else None,
     )
     subs = [diffrax.SubSaveAt(ts=ts)]
