@@ -39,7 +39,7 @@ from vke_jax.filters.nonlinear_deterministic import nd_initial_state
 from vke_jax.metrics import rmse, window_mask
 from vke_jax.reproduction import THESIS_OFFSETS
 
-MAX_STEPS = 100_000
+MAX_STEPS = 200_000
 
 
 def problem(traj, name):

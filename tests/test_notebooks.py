@@ -18,8 +18,13 @@ nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
+# 03 compiles gradients through the ND filter: 2.5-3.5 min on a loaded 2-core machine, which
+# would put the four notebooks over ~4 minutes together, so it runs with `-m slow` only.
+SLOW = {"03_gradient_tuning"}
+PARAMS = [pytest.param(p, marks=[pytest.mark.slow] if p.stem in SLOW else [], id=p.stem)
+          for p in NOTEBOOKS]  # fmt: skip
 KERNEL = "vke-test-python3"
-LIMIT_S = 120.0
+LIMIT_S = 120.0  # the target per notebook; the assert allows 2x for a loaded machine
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +52,7 @@ def test_there_are_notebooks():
     assert [p.name[:3] for p in NOTEBOOKS] == ["01_", "02_", "03_", "04_"]
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", PARAMS)
 def test_notebook_runs(path, kernel_env, tmp_path, monkeypatch):
     monkeypatch.setenv("VKE_NOTEBOOK_OUT", str(tmp_path / "out"))
     nb = nbformat.read(path, as_version=4)

@@ -12,8 +12,9 @@ Losses are pure functions of (parameters, batch) built by `make_loss`:
   quantities of (RMSE_q / scale_q)^2, where scale_q is the error a user would call "one
   unit" (`DEFAULT_SCALES`: 0.1 m/s for vx and vy, 0.01 rad/s for r, 100 N for a force), so
   quantities of different units weigh alike and the loss is dimensionless.
-- "nll": the negative log-likelihood of the innovations per sample (needs no truth: works
-  on logged data).
+- "nll": the negative log-likelihood of the innovations per sample over the window (needs
+  no truth: works on logged data; the window leaves out the start, where the P0 = 1e6 prior
+  dominates the likelihood).
 - "nees": a consistency loss, (mean normalised error squared / k - 1)^2 over the k reported
   quantities with their filter standard deviations (the diagonal NEES), which pushes the
   filter's covariance to match its actual errors.
@@ -176,7 +177,7 @@ def make_loss(
         filter_kind: "ls" (`run_ls`) or "nd" (`run_nd`, robust default start).
         quantities: which of [vx, vy, r, Fxf, Fyf, Fxr, Fyr] the rmse/nees losses use.
         scales: RMSE scale per quantity (defaults `DEFAULT_SCALES`), in its SI unit.
-        window: time window [s] of the rmse/nees losses.
+        window: time window [s] of the losses.
         options: filter options (ND default: its robust start).
     """
     if kind not in ("rmse", "nll", "nees"):
@@ -195,7 +196,8 @@ def make_loss(
         run = runner(traj, z, e, model=model, options=options)
         mask = window_mask(traj.ts, window).astype(float)
         if kind == "nll":
-            return -jnp.mean(run.result.loglik)
+            # Over the window: the first samples are dominated by the P0 = 1e6 prior.
+            return -jnp.sum(mask * run.result.loglik) / jnp.sum(mask)
         err = (run.estimate - truth_of(traj))[:, idx]
         if kind == "rmse":
             return jnp.sum(mask[:, None] * err**2, axis=0) / jnp.sum(mask)

@@ -148,7 +148,9 @@ def _nd_batch(traj, seeds):
         z = sample_sensors(traj, key=key)
         u, y = model.signals(traj.inputs[:, 0], None, z)
         x0, P0 = nd_initial_state(e, vx0=traj.states[0, 0], suspension_P0=DEFAULT_ND_SUSPENSION_P0)
-        result, stats = run_continuous_filter(model, x0, P0, traj.ts, u, y, max_steps=50_000)
+        result, stats = run_continuous_filter(
+            model, x0, P0, traj.ts, u, y, max_steps=200_000, record_steps=False
+        )
         late = (traj.ts >= 0.5)[:, None]
         err = jnp.max(jnp.where(late, jnp.abs(result.x[:, :3] - traj.states[:, :3]), 0.0), axis=0)
         return result.diverged, stats.success, err

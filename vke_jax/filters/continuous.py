@@ -425,3 +425,21 @@ def continuous_estimates(
         r, stats[name] = run_continuous_filter(model, x0, P0, traj.ts, u, y, **solve)
         runs[name] = (r.outputs[:, :7], r.outputs_std[:, :7], r.outputs[:, 7], r.diverged)
     return runs, stats
+
+
+def summarize_stats(stats: ContinuousStats) -> dict:
+    """Table-3-like summary of a batch of solves (any batch shape), JSON-ready.
+
+    Returns:
+        {"runs", "failed", "accepted_mean", "rejected_mean", "min_step" (smallest over the
+        runs) [s], "mean_step" (mean over the runs) [s]}.
+    """
+    ok = np.asarray(stats.success).reshape(-1)
+    return {
+        "runs": int(ok.size),
+        "failed": int((~ok).sum()),
+        "accepted_mean": float(np.mean(np.asarray(stats.num_accepted))),
+        "rejected_mean": float(np.mean(np.asarray(stats.num_rejected))),
+        "min_step": float(np.nanmin(np.asarray(stats.min_step))),
+        "mean_step": float(np.mean(np.asarray(stats.mean_step))),
+    }
