@@ -36,7 +36,7 @@ def _fmt(value) -> str:
     return "-" if value is None else f"{value:.4g}"
 
 
-def _table(rows, title) -> list[str]:
+def results_table(rows, title) -> list[str]:
     names = ("vx", "vy", "r", *FORCES)
     lines = [f"### {title}", "", "| estimator | e | " + " | ".join(
         f"{n} [{'m/s' if n[0] == 'v' else 'rad/s' if n == 'r' else 'N'}]" for n in names
@@ -106,8 +106,8 @@ def write_summary_md(path, summary, elapsed_s) -> None:
         "wheel-speed noise in the innovation covariance, lambda random walk); `nd_thesis` (the "
         "ND EKF with one plain update per sample and Q = 0, as the thesis' equations read).",
         "",
-        *_table(rows, "Window [0.5, 3] s"),
-        *_table(summary["results_full"], "Whole run [0, 3] s"),
+        *results_table(rows, "Window [0.5, 3] s"),
+        *results_table(summary["results_full"], "Whole run [0, 3] s"),
         "## The thesis' claims (MODEL.md section 8)",
         "",
         *claims(rows),
