@@ -26,8 +26,8 @@ import numpy as np
 
 import vke_jax as vke
 from vke_jax.estimators import (
+    CONTINUOUS_ND_SUSPENSION_P0,
     DEFAULT_ND_OPTIONS,
-    DEFAULT_ND_SUSPENSION_P0,
     ESTIMATE_NAMES,
     default_nd_model,
     truth_of,
@@ -58,7 +58,7 @@ def problem(traj, name):
     model = default_nd_model()
 
     def prior(e):
-        return nd_initial_state(e, vx0=traj.states[0, 0], suspension_P0=DEFAULT_ND_SUSPENSION_P0)
+        return nd_initial_state(e, vx0=traj.states[0, 0], suspension_P0=CONTINUOUS_ND_SUSPENSION_P0)
 
     def signals(z):
         return model.signals(traj.inputs[:, 0], None, z)

@@ -46,7 +46,7 @@ def programs(traj):
         return run.estimate, run.diverged
 
     def reproduction(key):
-        return _estimate_all(traj, jnp.asarray(E), key, ls_model, nd_model, nd_thesis)
+        return _estimate_all(traj, jnp.asarray(E), key, ls_model, nd_model, nd_thesis, None)
 
     return {"ls": ls, "nd": nd, "reproduction": reproduction}
 

@@ -10,6 +10,7 @@ Run: python benchmarks/bench_fitting.py [--batch 64] [--filter ls|nd] [--repeats
 """
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -53,8 +54,7 @@ def measure(filter_kind: str, batch_size: int, checkpoint: bool, repeats: int) -
     else:
         model, targets = vk.default_nd_model(), ["burckhardt"]
         base = vk.DEFAULT_ND_OPTIONS
-        options = FilterOptions(splits=base.splits, split_samples=base.split_samples,
-                                split_ratio=base.split_ratio, checkpoint=checkpoint)  # fmt: skip
+        options = dataclasses.replace(base, checkpoint=checkpoint)
     trainables = preset_trainables(filter_kind, targets)
     loss = make_loss("rmse", filter_kind, options=options)
     theta = initial_unconstrained(model, trainables)

@@ -25,7 +25,8 @@ def no_figures(tmp_path_factory):
 def test_summary_json_contract(no_figures):
     with open(no_figures / "summary.json") as handle:
         summary = json.load(handle)
-    assert set(summary) == {"window", "rate_hz", "seeds", "results", "results_full"}
+    assert set(summary) == {"mode", "window", "rate_hz", "seeds", "results", "results_full"}
+    assert summary["mode"] == "continuous-discrete"
     assert summary["window"] == [0.5, 3.0]
     assert summary["rate_hz"] == 1000.0 and summary["seeds"] == 2
     for key in ("results", "results_full"):
@@ -52,6 +53,64 @@ def test_summary_md_has_the_claims(no_figures):
     assert "*at e = 1, ND tracks everything better than LS*" in text
     assert "### Window [0.5, 3] s" in text and "### Whole run [0, 3] s" in text
     assert not [f for f in os.listdir(no_figures) if f.endswith(".png")]
+
+
+@pytest.fixture(scope="module")
+def continuous(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce_continuous")
+    args = [*ARGS, "--out", str(out), "--no-figures", "--mode", "continuous",
+            "--max-steps", "10000"]  # fmt: skip
+    assert main(args) == 0
+    with open(out / "summary.json") as handle:
+        return json.load(handle), (out / "summary.md").read_text()
+
+
+def test_continuous_mode_summary_json(continuous):
+    summary, _ = continuous
+    assert summary["mode"] == "continuous"
+    assert {"results", "results_full", "results_continuous_discrete", "step_statistics",
+            "thesis_table3", "solver"} <= set(summary)  # fmt: skip
+    assert summary["solver"] == {"solver": "Dopri5", "rtol": 8e-4, "atol": 8e-4,
+                                 "form": "information", "max_steps": 10000}  # fmt: skip
+    pairs = [(name, e) for name in ESTIMATORS for e in (0.1, 1.0)]
+    assert [(r["estimator"], r["e"]) for r in summary["results"]] == pairs
+    assert [(r["estimator"], r["e"]) for r in summary["results_continuous_discrete"]] == pairs
+    stats = summary["step_statistics"]
+    assert [(r["estimator"], r["e"]) for r in stats] == pairs[2:]  # no kinematic solve
+    results = {(r["estimator"], r["e"]): r for r in summary["results"]}
+    for row in stats:
+        assert row["runs"] == 2 and len(row["failures"]) == row["failed"]
+        # A failed solve is counted as a divergence, never reported as a finite RMSE.
+        assert results[(row["estimator"], row["e"])]["diverged"] >= row["failed"]
+        if row["estimator"] != "nd_thesis":
+            assert row["failed"] == 0 and row["t_end_min"] == 3.0
+            assert 0 < row["min_step"] <= row["mean_step"] <= 1e-3
+            assert row["accepted_mean"] >= 3000  # at least one step per sample
+        for line in row["failures"]:
+            assert line.startswith(f"{row['estimator']} e={row['e']:g} seed ")
+            assert "maximum number of solver steps" in line
+    assert summary["thesis_table3"]["nd"]["min_step"] == 1.91e-18
+    # The default ND agrees between the modes to a few cm/s.
+    other = {(r["estimator"], r["e"]): r for r in summary["results_continuous_discrete"]}
+    for e in (0.1, 1.0):
+        a, b = results[("nd", e)]["rmse"], other[("nd", e)]["rmse"]
+        assert abs(a["vx"] - b["vx"]) < 0.03 and abs(a["vy"] - b["vy"]) < 0.03
+
+
+def test_continuous_mode_summary_md(continuous):
+    _, text = continuous
+    assert "Filters integrated in continuous mode." in text
+    assert "## Continuous vs continuous-discrete" in text
+    assert "## Step statistics (cf. the thesis' Table 3)" in text
+    side = text.split("## Continuous vs continuous-discrete")[1].split("## Step statistics")[0]
+    row = side.split("| nd | 0.1 | ")[1].split("\n")[0]
+    assert row.count(" / ") == 8  # seven quantities and the divergence counts
+    assert "| 1.91e-18 | 3.2e-05 |" in text
+
+
+def test_bad_continuous_tolerance_exit_code_2(tmp_path, capsys):
+    assert main([*ARGS, "--out", str(tmp_path), "--mode", "continuous", "--rtol", "0"]) == 2
+    assert "--rtol and --atol must be > 0" in capsys.readouterr().err
 
 
 def test_figures(tmp_path, capsys):

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from vke_jax.estimators import truth_of
+from vke_jax.filters.continuous import ContinuousOptions
 from vke_jax.metrics import rmse, window_mask
 from vke_jax.reproduction import (
     ESTIMATORS,
@@ -15,6 +16,7 @@ from vke_jax.reproduction import (
     THESIS_OFFSETS,
     WINDOW,
     reproduce,
+    step_statistics,
     summarize,
 )
 
@@ -128,3 +130,26 @@ def test_errors():
         reproduce(seeds=0)
     with pytest.raises(ValueError, match="offsets must not be empty"):
         reproduce(offsets=())
+    with pytest.raises(ValueError, match="mode must be one of"):
+        reproduce(mode="discrete")
+    with pytest.raises(ValueError, match="continuous options were given but mode is"):
+        reproduce(continuous=ContinuousOptions())
+    with pytest.raises(ValueError, match="form must be one of"):
+        ContinuousOptions(form="sqrt")
+    with pytest.raises(ValueError, match="rtol must be > 0"):
+        ContinuousOptions(rtol=0.0)
+
+
+def test_step_statistics_need_continuous_mode(small):
+    with pytest.raises(ValueError, match="only for a mode='continuous' reproduction"):
+        step_statistics(small)
+
+
+def test_default_nd_starts_from_the_thesis_prior():
+    # The robust start is the bounds, the split and the noise model, not a smaller P0.
+    from vke_jax.estimators import DEFAULT_ND_OPTIONS, DEFAULT_ND_SUSPENSION_P0
+    from vke_jax.filters.nonlinear_deterministic import nd_initial_state
+
+    _, P0 = nd_initial_state(0.5, suspension_P0=DEFAULT_ND_SUSPENSION_P0)
+    np.testing.assert_array_equal(np.asarray(P0), 1e6 * np.eye(8))
+    assert DEFAULT_ND_OPTIONS.constrain

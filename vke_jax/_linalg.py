@@ -54,3 +54,14 @@ def logdet_from_cholesky(L: Float[Array, "n n"]) -> Float[Array, ""]:
 def symmetrize(P: Float[Array, "n n"]) -> Float[Array, "n n"]:
     """(P + P^T)/2: keeps rounding from making a covariance asymmetric."""
     return 0.5 * (P + P.T)
+
+
+def spd_inverse_unrolled(M: Float[Array, "n n"]) -> Float[Array, "n n"]:
+    """Inverse of a small symmetric positive definite M by the unrolled Cholesky factor.
+
+    Used instead of `jnp.linalg.inv` (LAPACK getrf): two batched LAPACK calls running at once
+    in one program (e.g. the LS and ND branches of a reproduction) deadlocked on the shared
+    CPU thread pool, as the solves inside the scan did under `shard_map`.
+    """
+    L = cholesky_unrolled(M)
+    return symmetrize(cho_solve_unrolled(L, jnp.eye(M.shape[-1], dtype=M.dtype)))

@@ -20,7 +20,7 @@ kinematic).
 A log has no true initial state. The filters start from the data (`log_initial_state`):
 vx0 = Rw (omega_f + omega_r)/2 and r0 = r of the first row, vy0 = 0, lambda0 = 1, with the
 prior variances `LOG_PRIOR_VAR` (vx, vy: 1 m^2/s^2, r: 0.01 rad^2/s^2, lambda: 1; the ND
-suspension states: the default `DEFAULT_ND_SUSPENSION_P0`; the LS wheel speeds: 1 rad^2/s^2,
+suspension states: 1, the rates' physical range; the LS wheel speeds: 1 rad^2/s^2,
 the LS force chains: the thesis' 1e6). Every one of these is a keyword of `estimate`.
 
 Long logs are processed in chunks of `chunk_size` rows carrying (x, P) across chunks: each
@@ -43,7 +43,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .estimators import DEFAULT_ND_OPTIONS, DEFAULT_ND_SUSPENSION_P0, default_nd_model
+from .estimators import DEFAULT_ND_OPTIONS, default_nd_model
 from .filters.ekf import FilterOptions, run_filter
 from .filters.kinematic import kinematic_estimate
 from .filters.linear_stochastic import THESIS_P0, LinearStochasticModel
@@ -57,7 +57,7 @@ INPUT_COLUMNS = {"nd": ("delta", "omega_f", "omega_r"), "ls": ("delta", "Tb"),
                  "kinematic": ("delta", "omega_f", "omega_r")}  # fmt: skip
 # Prior variances of the log start (SI units squared).
 LOG_PRIOR_VAR = {"vx": 1.0, "vy": 1.0, "r": 0.01, "lam": 1.0, "omega": 1.0,
-                 "suspension": DEFAULT_ND_SUSPENSION_P0, "force": THESIS_P0}  # fmt: skip
+                 "suspension": 1.0, "force": THESIS_P0}  # fmt: skip
 MIN_ROWS = 10
 DEFAULT_CHUNK = 20_000
 # Unit checks: beyond these a log is almost surely in other units.
@@ -383,10 +383,10 @@ class _Runner:
         base = DEFAULT_ND_OPTIONS if filter_kind == "nd" else FilterOptions()
         base = base if options is None else options
         self.first_options = dataclasses.replace(base, full_covariance=True)
-        self.later_options = FilterOptions(
-            substeps=base.substeps, iterations=base.iterations, full_covariance=True,
-            checkpoint=base.checkpoint,
-        )  # fmt: skip
+        # Later blocks: the same filter without the split start (constraints included).
+        self.later_options = dataclasses.replace(
+            base, splits=1, split_samples=0, full_covariance=True
+        )
         self.split_rows = base.split_samples if base.splits > 1 else 0
         if chunk_size is not None and chunk_size <= self.split_rows:
             raise ValueError(

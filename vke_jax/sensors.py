@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from ._checks import check_covariance
+from ._linalg import cholesky_unrolled
 from ._types import Array, ArrayLike, Float, PRNGKeyArray
 from .vehicle.plant import Trajectory
 
@@ -55,6 +56,8 @@ def sample_sensors(
     """
     R0 = as_covariance(R0, 5, "R0")
     clean = true_measurements(traj)
-    chol = jnp.linalg.cholesky(R0)
+    # Unrolled, not LAPACK: concurrent LAPACK calls in one batched program can deadlock
+    # on the CPU thread pool (see `_linalg`).
+    chol = cholesky_unrolled(R0)
     noise = jax.random.normal(key, clean.shape, dtype=clean.dtype) @ chol.T
     return clean + noise

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from vke_jax.estimators import DEFAULT_ND_SUSPENSION_P0, default_nd_model
+from vke_jax.estimators import CONTINUOUS_ND_SUSPENSION_P0, default_nd_model
 from vke_jax.filters.continuous import (
     ContinuousSolveError,
     check_solves,
@@ -147,7 +147,9 @@ def _nd_batch(traj, seeds):
     def run(e, key):
         z = sample_sensors(traj, key=key)
         u, y = model.signals(traj.inputs[:, 0], None, z)
-        x0, P0 = nd_initial_state(e, vx0=traj.states[0, 0], suspension_P0=DEFAULT_ND_SUSPENSION_P0)
+        x0, P0 = nd_initial_state(
+            e, vx0=traj.states[0, 0], suspension_P0=CONTINUOUS_ND_SUSPENSION_P0
+        )
         result, stats = run_continuous_filter(
             model, x0, P0, traj.ts, u, y, max_steps=200_000, record_steps=False
         )

@@ -5,8 +5,17 @@ import os
 import time
 
 from ..estimators import truth_of
+from ..filters.continuous import FORMS, ContinuousOptions
 from ..io import ensure_writable_dir, load_filter_params, write_json
-from ..reproduction import THESIS_OFFSETS, WINDOW, reproduce, summarize
+from ..reproduction import (
+    MODES,
+    THESIS_OFFSETS,
+    THESIS_TABLE3,
+    WINDOW,
+    reproduce,
+    step_statistics,
+    summarize,
+)
 from ._args import parse_offsets
 
 NAME = "reproduce"
@@ -29,6 +38,18 @@ def add_parser(subparsers) -> None:
     p.add_argument("--out", default="reproduction", help="output directory (./reproduction)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--params", help="params.json from `vke tune`: replaces that filter's model")
+    p.add_argument("--mode", choices=MODES, default=MODES[0],
+                   help="integration of the LS/ND filters: continuous-discrete (default) or "
+                   "continuous (the thesis' Kalman-Bucy ODE; also runs the default for a "
+                   "side-by-side table and reports Table 3 step statistics)")  # fmt: skip
+    p.add_argument("--rtol", type=float, default=8e-4,
+                   help="continuous mode: solver rtol (thesis ode45: 8e-4)")  # fmt: skip
+    p.add_argument("--atol", type=float, default=8e-4,
+                   help="continuous mode: solver atol (thesis ode45: 8e-4)")  # fmt: skip
+    p.add_argument("--form", choices=FORMS, default="information",
+                   help="continuous mode: integrate P^-1 (information, default) or P")  # fmt: skip
+    p.add_argument("--max-steps", type=int, default=100_000,
+                   help="continuous mode: solver step budget per run (100000)")  # fmt: skip
     p.set_defaults(run=run)
 
 
@@ -89,6 +110,64 @@ def claims(rows) -> list[str]:
     return out
 
 
+def side_by_side_table(continuous_rows, discrete_rows) -> list[str]:
+    """Continuous vs continuous-discrete RMSE per estimator and offset, cells "cont / c-d"."""
+    names = ("vx", "vy", "r", *FORCES)
+    other = {(r["estimator"], r["e"]): r for r in discrete_rows}
+    lines = ["| estimator | e | " + " | ".join(names) + " | diverged |",
+             "|---|---|" + "---|" * (len(names) + 1)]  # fmt: skip
+    for row in continuous_rows:
+        base = other.get((row["estimator"], row["e"]))
+        if base is None or row["estimator"] == "kinematic":
+            continue
+        cells = [f"{_fmt(row['rmse'].get(n))} / {_fmt(base['rmse'].get(n))}" for n in names]
+        div = f"{row['diverged']}/{row['runs']} / {base['diverged']}/{base['runs']}"
+        lines.append(f"| {row['estimator']} | {row['e']:g} | " + " | ".join(cells) + f" | {div} |")
+    return lines + [""]
+
+
+def table3(rows) -> list[str]:
+    """Step statistics per estimator and offset beside the thesis' Table 3."""
+    lines = ["| estimator | e | runs | failed | reached [s] | accepted (mean) | rejected (mean) "
+             "| min step [s] | mean step [s] | thesis min step [s] | thesis mean step [s] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        lines.append(
+            f"| {r['estimator']} | {r['e']:g} | {r['runs']} | {r['failed']} | "
+            f"{r['t_end_min']:.4g} | "
+            f"{r['accepted_mean']:.0f} | {r['rejected_mean']:.0f} | {r['min_step']:.3g} | "
+            f"{r['mean_step']:.3g} | {_fmt(r['thesis_min_step'])} | {_fmt(r['thesis_mean_step'])} |"
+        )
+    failures = [line for r in rows for line in r["failures"]]
+    if failures:
+        lines += ["", "Failed solves (counted as diverged):", ""] + [f"- {f}" for f in failures]
+    return lines + [""]
+
+
+def continuous_section(summary) -> list[str]:
+    """summary.md's continuous-mode part: the side-by-side table and Table 3."""
+    solver = summary["solver"]
+    return [
+        "## Continuous vs continuous-discrete",
+        "",
+        f"RMSE over [{summary['window'][0]}, {summary['window'][1]}] s, mean over the seeds "
+        "that did not diverge; each cell is *continuous / continuous-discrete* (same seeds, "
+        "same design models and priors). Continuous mode: the Kalman-Bucy ODE of x_hat and "
+        f"P (eqs 47-49, 59-61), {solver['solver']} at rtol = {solver['rtol']:g}, "
+        f"atol = {solver['atol']:g}, {solver['form']} form, measurements held between "
+        "samples, R read as the density R dt.",
+        "",
+        *side_by_side_table(summary["results"], summary["results_continuous_discrete"]),
+        "## Step statistics (cf. the thesis' Table 3)",
+        "",
+        "Accepted and rejected steps are means over the seeds; min step is the smallest "
+        "over the seeds, mean step = (time reached - t0) / accepted steps, averaged over "
+        "the seeds; reached is the earliest time any seed's solve got to.",
+        "",
+        *table3(summary["step_statistics"]),
+    ]
+
+
 def write_summary_md(path, summary, elapsed_s) -> None:
     """Write summary.md: tables, the thesis claims checked, and the ND start comparison."""
     rows = summary["results"]
@@ -96,15 +175,19 @@ def write_summary_md(path, summary, elapsed_s) -> None:
     lines = [
         "# Thesis reproduction",
         "",
+        f"Filters integrated in {summary['mode']} mode. "
         f"Thesis manoeuvre, {summary['rate_hz']:g} Hz sensors, {summary['seeds']} noise seeds "
         f"per offset (seed i uses `jax.random.key(i)`). RMSE over t in "
         f"[{summary['window'][0]}, {summary['window'][1]}] s, mean ± std over the seeds that "
         f"did not diverge. Wall time {elapsed_s:.1f} s including compilation.",
         "",
         "Estimators: `kinematic` (eq 43); `ls` (17-state LS EKF, thesis Q0 = 0.1 I, P0 = 1e6 I);"
-        " `nd` (8-state ND EKF, thesis x0/P0 with the robust start: split first updates, "
-        "wheel-speed noise in the innovation covariance, lambda random walk); `nd_thesis` (the "
-        "ND EKF with one plain update per sample and Q = 0, as the thesis' equations read).",
+        " `nd` (8-state ND EKF, thesis x0 and P0 = 1e6 I with the robust start: split first "
+        "updates, the suspension states' and lambda's physical bounds applied by PDF "
+        "truncation, wheel-speed noise in the innovation covariance, lambda random walk; in "
+        "continuous mode the bounds become a prior variance of 1 on the suspension states); "
+        "`nd_thesis` (the ND EKF with one plain update per sample, Q = 0 and no bounds, as "
+        "the thesis' equations read).",
         "",
         *results_table(rows, "Window [0.5, 3] s"),
         *results_table(summary["results_full"], "Whole run [0, 3] s"),
@@ -119,6 +202,7 @@ def write_summary_md(path, summary, elapsed_s) -> None:
         + "; ".join(f"{r['estimator']} e={r['e']:g}: {r['diverged']}/{r['runs']}"
                     for r in nd_rows) + ".",
         "",
+        *(continuous_section(summary) if summary["mode"] == "continuous" else []),
         "The LS filter with the thesis' Q0 keeps its vx, vy offsets (no LS measurement "
         "depends on them) and its lateral forces drift apart after the inputs are released at "
         "1.8 s; that is the thesis' setting, reported as it is (`vke tune` addresses it).",
@@ -134,27 +218,46 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}.")
     if not args.rate > 0:
         raise ValueError(f"--rate must be > 0 Hz, got {args.rate}.")
+    if args.mode == "continuous" and not (args.rtol > 0 and args.atol > 0):
+        raise ValueError(f"--rtol and --atol must be > 0, got {args.rtol}, {args.atol}.")
     out = ensure_writable_dir(args.out)
     start = time.perf_counter()
 
     def say(text):
         print(f"[{time.perf_counter() - start:6.1f} s] {text}", flush=True)
 
+    continuous = None
+    if args.mode == "continuous":
+        continuous = ContinuousOptions(rtol=args.rtol, atol=args.atol, form=args.form,
+                                       max_steps=args.max_steps)  # fmt: skip
     models = {}
     if args.params:
         kind, model = load_filter_params(args.params)
         models[f"{kind}_model"] = model
         say(f"using the tuned {kind.upper()} filter from {args.params}")
-    rep = reproduce(seeds=args.seeds, offsets=args.offsets, rate=args.rate, progress=say,
-                    **models)  # fmt: skip
+    common = {"seeds": args.seeds, "offsets": args.offsets, "rate": args.rate, "progress": say,
+              **models}  # fmt: skip
+    if continuous is not None:
+        discrete = summarize(reproduce(**common), WINDOW)
+    rep = reproduce(mode=args.mode, continuous=continuous, **common)
     say("computing error tables")
     summary = {
+        "mode": args.mode,
         "window": list(WINDOW),
         "rate_hz": args.rate,
         "seeds": args.seeds,
         "results": summarize(rep, WINDOW),
         "results_full": summarize(rep, (0.0, float(rep.traj.ts[-1]))),
     }
+    if continuous is not None:
+        stats = step_statistics(rep)
+        summary["results_continuous_discrete"] = discrete
+        summary["solver"] = {"solver": "Dopri5", "rtol": args.rtol, "atol": args.atol,
+                             "form": args.form, "max_steps": args.max_steps}  # fmt: skip
+        summary["step_statistics"] = stats
+        summary["thesis_table3"] = THESIS_TABLE3
+        for line in (f for row in stats for f in row["failures"]):
+            say(f"solve failed: {line}")
     write_json(os.path.join(out, "summary.json"), summary)
     if not args.no_figures:
         say("drawing figures")

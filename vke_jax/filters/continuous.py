@@ -35,14 +35,16 @@ minutes, for no fewer steps. So the default solver is the explicit `diffrax.Dopr
 Dormand-Prince pair of MATLAB's ode45, which the thesis used) with a max-norm error test
 (ode45's per-component test), which keeps Table 3 comparable.
 
-What does fail is the covariance form at the thesis' tolerance: atol = 8e-4 exceeds the
-small variances it should control (P_rr ~ 3e-5), the start transient overshoots, P loses
-definiteness and the filter diverges at the first sample (LS and ND); it needs
-rtol = atol ~ 1e-6. The default `form="information"` integrates Y = P^-1 instead,
+What an explicit step does fail at is the start transient: a step that overshoots leaves
+the model's range or makes the covariance indefinite. Such a stage gets an infinite
+derivative and `_error_norm` turns the resulting NaN error into a rejection (diffrax would
+otherwise propose a NaN step and stall), so the step is retried smaller. With that, both
+forms run the thesis manoeuvre at 8e-4 (benchmarks/bench_continuous.py). The default
+`form="information"` integrates Y = P^-1, normalised by the prior,
 
     Y' = -Y A - A^T Y - Y G Y + H^T Rc^-1 H,     x_hat' = f + Y^-1 H^T Rc^-1 (z - h),
 
-whose start is not stiff at all (Y grows linearly from 1e-6 I), and whose relative
+whose start is not stiff at all (Y grows linearly from P0^-1), and whose relative
 tolerance acts on the well-determined directions (large Y). Both forms solve the same
 Riccati equation (a test checks both against the continuous algebraic Riccati equation).
 
@@ -56,9 +58,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
-from .._linalg import cho_solve_unrolled, cholesky_unrolled, logdet_from_cholesky, symmetrize
+from .._linalg import (
+    cho_solve_unrolled,
+    cholesky_unrolled,
+    logdet_from_cholesky,
+    spd_inverse_unrolled,
+    symmetrize,
+)
 from .._types import Array, ArrayLike, Bool, Float, Int, ScalarLike
 from .ekf import AbstractDesignModel, FilterResult, _check_run_inputs
 
@@ -70,8 +77,11 @@ class ContinuousStats(eqx.Module):
 
     Attributes:
         num_steps: steps attempted. num_accepted, num_rejected: accepted / rejected steps.
-        min_step, mean_step: smallest and mean accepted step [s] (NaN when not recorded;
-            steps clipped at a sample time count like any other).
+        min_step, mean_step: smallest and mean accepted step [s] (min_step NaN when not
+            recorded; steps clipped at a sample time count like any other); the mean is
+            (t_end - t0) / num_accepted, as ode45's statistics give it.
+        t_end: the time the solve reached [s] (the final time on success; NaN for a
+            failed solve whose steps were not recorded).
         success: whether the solve reached the final time.
         result: diffrax's result code (0 = success); `failure_message` says what it means.
     """
@@ -81,8 +91,41 @@ class ContinuousStats(eqx.Module):
     num_rejected: Int[Array, ""]
     min_step: Float[Array, ""]
     mean_step: Float[Array, ""]
+    t_end: Float[Array, ""]
     success: Bool[Array, ""]
     result: Int[Array, ""]
+
+
+class ContinuousOptions(eqx.Module):
+    """How `run_continuous_filter` integrates (the estimators' `continuous=` argument).
+
+    Attributes:
+        rtol, atol: the solver's tolerances (thesis: ode45 at RelTol = AbsTol = 8e-4).
+        form: "information" (default) or "covariance" (the thesis' P equation).
+        max_steps: the solver's step budget per run.
+        record_steps: record step times, for `ContinuousStats.min_step`.
+    """
+
+    rtol: float = 8e-4
+    atol: float = 8e-4
+    form: str = eqx.field(static=True, default="information")
+    max_steps: int = eqx.field(static=True, default=100_000)
+    record_steps: bool = eqx.field(static=True, default=True)
+
+    def __check_init__(self):
+        if self.form not in FORMS:
+            raise ValueError(f"form must be one of {FORMS}, got {self.form!r}.")
+        for name in ("rtol", "atol"):
+            value = getattr(self, name)
+            if isinstance(value, int | float) and not value > 0:
+                raise ValueError(f"{name} must be > 0, got {value}.")
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}.")
+
+    def as_kwargs(self) -> dict:
+        """The keyword arguments of `run_continuous_filter`."""
+        return {"rtol": self.rtol, "atol": self.atol, "form": self.form,
+                "max_steps": self.max_steps, "record_steps": self.record_steps}  # fmt: skip
 
 
 def failure_message(code) -> str:
@@ -98,6 +141,32 @@ class ContinuousSolveError(RuntimeError):
     """Raised by `check_solves` when some continuous-time filter solves failed."""
 
 
+def solve_failures(stats: ContinuousStats, *, labels=None) -> list[str]:
+    """One line per failed run (any batch shape): which run, why, after how many steps.
+
+    Args:
+        stats: the stats of one run or of a vmapped batch.
+        labels: optional callable index-tuple -> str naming a run (e.g. offset and seed).
+
+    Returns:
+        The lines, empty when every solve reached the final time.
+    """
+    success = np.asarray(stats.success)
+    codes = np.broadcast_to(np.asarray(stats.result), success.shape)
+    steps = np.broadcast_to(np.asarray(stats.num_steps), success.shape)
+    reached = np.broadcast_to(np.asarray(stats.t_end), success.shape)
+    lines = []
+    failed = zip(*np.nonzero(~success), strict=True) if success.ndim else [()] * int(~success)
+    for idx in failed:
+        idx = tuple(int(i) for i in idx)
+        name = labels(idx) if labels is not None else (f"run {idx}" if idx else "the run")
+        lines.append(
+            f"{name}: {failure_message(codes[idx])} (after {int(steps[idx])} steps, at "
+            f"t = {float(reached[idx]):.6g} s)"
+        )
+    return lines
+
+
 def check_solves(stats: ContinuousStats, *, labels=None) -> None:
     """Raise `ContinuousSolveError` naming every failed run (any batch shape) and why.
 
@@ -108,18 +177,12 @@ def check_solves(stats: ContinuousStats, *, labels=None) -> None:
     Raises:
         ContinuousSolveError: when any run did not reach the final time.
     """
-    success = np.asarray(stats.success)
-    if success.all():
+    lines = solve_failures(stats, labels=labels)
+    if not lines:
         return
-    codes = np.broadcast_to(np.asarray(stats.result), success.shape)
-    steps = np.broadcast_to(np.asarray(stats.num_steps), success.shape)
-    lines = []
-    for idx in zip(*np.nonzero(~success), strict=True) if success.ndim else [()]:
-        idx = tuple(int(i) for i in idx)
-        name = labels(idx) if labels is not None else (f"run {idx}" if idx else "the run")
-        lines.append(f"{name}: {failure_message(codes[idx])} (after {int(steps[idx])} steps)")
     raise ContinuousSolveError(
-        f"{len(lines)} of {max(success.size, 1)} continuous-time filter solves failed:\n  "
+        f"{len(lines)} of {max(np.size(stats.success), 1)} continuous-time filter solves "
+        "failed:\n  "
         + "\n  ".join(lines)
         + "\nIncrease max_steps, loosen rtol/atol, or use form='information'."
     )
@@ -129,7 +192,7 @@ def _error_norm(error):
     # ode45's per-component (max) test. A step through an undefined region (an infinite
     # stage derivative, see `_vector_field`) has a NaN error; diffrax would then propose a
     # NaN step and stall, so it counts as infinite: rejected, and the step shrinks.
-    value = optx.max_norm(error)
+    value = jnp.max(jnp.asarray([jnp.max(jnp.abs(leaf)) for leaf in jax.tree.leaves(error)]))
     return jnp.where(jnp.isnan(value), jnp.inf, value)
 
 
@@ -240,10 +303,8 @@ def run_continuous_filter(
         zs: (T, m) measurements (NaN = missing).
         rtol, atol: the solver's tolerances (thesis: 8e-4, ode45's RelTol = AbsTol).
         solver: a diffrax adaptive solver (default `diffrax.Dopri5()`, ode45's pair).
-        form: "information" (integrate Y = P^-1; the default: it copes with the thesis'
-            P0 = 1e6 at the thesis' tolerances) or "covariance" (integrate P as the thesis
-            does; with Rc = R dt it loses definiteness in the start transient at 8e-4 and
-            needs rtol = atol ~ 1e-6, see the module docstring).
+        form: "information" (integrate Y = P^-1 scaled by the prior; default) or
+            "covariance" (integrate P, as the thesis does); see the module docstring.
         max_steps: the solver's step budget.
         record_steps: record step times for `min_step` (max_steps floats of memory per run).
         full_covariance: also return P at every sample.
@@ -276,7 +337,7 @@ def run_continuous_filter(
     # a Y of 1e-6 (which left the start uncontrolled and let Y turn indefinite).
     s = jnp.sqrt(jnp.diagonal(P0))
     scale = jnp.outer(s, s) if form == "information" else jnp.ones((n, n), P0.dtype)
-    M0 = P0 if form == "covariance" else jnp.linalg.inv(P0) * scale
+    M0 = P0 if form == "covariance" else spd_inverse_unrolled(P0) * scale
     y0 = jnp.concatenate([x0, symmetrize(M0).reshape(-1)])
     controller = diffrax.ClipStepSizeController(
         diffrax.PIDController(rtol=rtol, atol=atol, norm=_error_norm),
@@ -307,7 +368,7 @@ def run_continuous_filter(
         safe = jnp.where(finite[:, None, None], Ms, jnp.eye(n, dtype=Ms.dtype))
         Ps = jnp.where(
             finite[:, None, None],
-            jax.vmap(lambda M: symmetrize(jnp.linalg.inv(M)) * scale)(safe),
+            jax.vmap(lambda M: spd_inverse_unrolled(M) * scale)(safe),
             jnp.nan,
         )
 
@@ -366,65 +427,21 @@ def run_continuous_filter(
         # (the jump restarts at nextafter): rounding, not the solver's choice; not counted.
         sliver = sizes <= 16.0 * jnp.finfo(sizes.dtype).eps * jnp.abs(ends)
         min_step = jnp.min(jnp.where(jnp.isfinite(sizes) & ~sliver, sizes, jnp.inf))
+        t_end = jnp.max(jnp.where(jnp.isfinite(ends), ends, ts[0]))
     else:
         min_step = jnp.full((), jnp.nan)
+        t_end = jnp.where(success, ts[-1], jnp.nan)
     stats = ContinuousStats(
         num_steps=sol.stats["num_steps"],
         num_accepted=num_accepted,
         num_rejected=sol.stats["num_rejected_steps"],
         min_step=min_step,
-        mean_step=(ts[-1] - ts[0]) / jnp.maximum(num_accepted, 1),
+        mean_step=(t_end - ts[0]) / jnp.maximum(num_accepted, 1),
+        t_end=t_end,
         success=success,
         result=jnp.asarray(sol.result._value, jnp.int32),
     )
     return result, stats
-
-
-def continuous_estimates(
-    traj,
-    z: Float[Array, "T 5"],
-    e: ScalarLike,
-    ls_model,
-    nd_model,
-    nd_thesis,
-    *,
-    rtol: ScalarLike = 8e-4,
-    atol: ScalarLike = 8e-4,
-    max_steps: int = 100_000,
-) -> tuple[dict, dict]:
-    """The LS, ND and thesis-ND estimators of `reproduction._estimate_all` in continuous mode.
-
-    Same priors as `estimators.run_ls` / `run_nd` (the ND with `DEFAULT_ND_SUSPENSION_P0`,
-    the thesis ND with P0 = 1e6 I); `form="information"`, `Dopri5`.
-
-    Returns:
-        ({"ls" | "nd" | "nd_thesis": (estimate (T, 7), std (T, 7), lam (T,), diverged)},
-         {same keys: ContinuousStats}): the tuples `_estimate_all` builds, and the stats
-        for `check_solves`.
-    """
-    # Imported here: `estimators` sits above `filters` (it imports this package).
-    from ..estimators import DEFAULT_ND_SUSPENSION_P0
-    from .linear_stochastic import ls_initial_state
-    from .nonlinear_deterministic import nd_initial_state
-
-    solve = {"rtol": rtol, "atol": atol, "max_steps": max_steps}
-    runs, stats = {}, {}
-    u, y = ls_model.signals(traj.inputs[:, 0], traj.inputs[:, 1], z)
-    x0, P0 = ls_initial_state(
-        e, vx0=traj.states[0, 0], omega_f0=traj.states[0, 3], omega_r0=traj.states[0, 4],
-        Rw=ls_model.vehicle.Rw,
-    )  # fmt: skip
-    r, stats["ls"] = run_continuous_filter(ls_model, x0, P0, traj.ts, u, y, **solve)
-    runs["ls"] = (r.outputs, r.outputs_std, jnp.full(traj.ts.shape, jnp.nan), r.diverged)
-    for name, model, sus in (
-        ("nd", nd_model, DEFAULT_ND_SUSPENSION_P0),
-        ("nd_thesis", nd_thesis, None),
-    ):
-        u, y = model.signals(traj.inputs[:, 0], None, z)
-        x0, P0 = nd_initial_state(e, vx0=traj.states[0, 0], suspension_P0=sus)
-        r, stats[name] = run_continuous_filter(model, x0, P0, traj.ts, u, y, **solve)
-        runs[name] = (r.outputs[:, :7], r.outputs_std[:, :7], r.outputs[:, 7], r.diverged)
-    return runs, stats
 
 
 def summarize_stats(stats: ContinuousStats) -> dict:
@@ -432,7 +449,8 @@ def summarize_stats(stats: ContinuousStats) -> dict:
 
     Returns:
         {"runs", "failed", "accepted_mean", "rejected_mean", "min_step" (smallest over the
-        runs) [s], "mean_step" (mean over the runs) [s]}.
+        runs) [s], "mean_step" (mean over the runs) [s], "t_end_min" (the earliest time a
+        run reached) [s]}.
     """
     ok = np.asarray(stats.success).reshape(-1)
     return {
@@ -442,4 +460,5 @@ def summarize_stats(stats: ContinuousStats) -> dict:
         "rejected_mean": float(np.mean(np.asarray(stats.num_rejected))),
         "min_step": float(np.nanmin(np.asarray(stats.min_step))),
         "mean_step": float(np.mean(np.asarray(stats.mean_step))),
+        "t_end_min": float(np.min(np.asarray(stats.t_end))),
     }

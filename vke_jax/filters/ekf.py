@@ -10,6 +10,8 @@ the process-noise input map L(x, u) and the noise covariances. The core:
 - updates at each sample in Joseph form with Cholesky solves, optionally iterated
   (Gauss-Newton, the iterated EKF), and keeps P symmetric;
 - skips the missing (NaN) entries of a measurement;
+- optionally applies the model's interval constraints on the state after each (sub-)update
+  by Gaussian PDF truncation (`FilterOptions(constrain=True)`, `filters.constraints`);
 - flags divergence (a non-finite or non-positive covariance, a non-finite or implausible
   state) per run, and from then on holds the last good estimate, so one bad run does not
   turn a batch into NaNs.
@@ -30,6 +32,7 @@ import numpy as np
 from .._checks import check_covariance, check_finite, is_concrete
 from .._linalg import cho_solve_unrolled, cholesky_unrolled, logdet_from_cholesky, symmetrize
 from .._types import Array, ArrayLike, Bool, Float, Int
+from .constraints import truncate
 
 
 class AbstractDesignModel(eqx.Module):
@@ -91,6 +94,14 @@ class AbstractDesignModel(eqx.Module):
         """False where the estimate has left the model's physical range (divergence)."""
         return jnp.array(True)
 
+    def state_bounds(self) -> tuple[Float[ArrayLike, " n"], Float[ArrayLike, " n"]] | None:
+        """Physical interval (lo, hi) of each state, +-inf where unbounded (None: none).
+
+        Used only with `FilterOptions(constrain=True)`: the bounds are then information
+        that the filter applies by PDF truncation after each update.
+        """
+        return None
+
 
 class FilterOptions(eqx.Module):
     """Numerical settings of the continuous-discrete EKF (all static configuration).
@@ -108,6 +119,8 @@ class FilterOptions(eqx.Module):
             while P is large).
         full_covariance: also return P at every sample (T, n, n); otherwise its diagonal.
         checkpoint: `jax.checkpoint` the scan step (reverse mode stores only the carry).
+        constrain: apply the model's `state_bounds` after every (sub-)update by Gaussian
+            PDF truncation (`filters.constraints`).
     """
 
     substeps: int = eqx.field(static=True, default=1)
@@ -117,6 +130,7 @@ class FilterOptions(eqx.Module):
     split_samples: int = eqx.field(static=True, default=0)
     full_covariance: bool = eqx.field(static=True, default=False)
     checkpoint: bool = eqx.field(static=True, default=True)
+    constrain: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if not (isinstance(self.substeps, int) and self.substeps >= 1):
@@ -258,6 +272,7 @@ def update(
     iterations: int = 1,
     splits: int = 1,
     split_ratio: float = 10.0,
+    bounds: tuple[Float[ArrayLike, " n"], Float[ArrayLike, " n"]] | None = None,
 ) -> tuple[Float[Array, " n"], Float[Array, "n n"], UpdateInfo]:
     """Measurement update at one sample, Joseph form, NaN entries of z skipped.
 
@@ -266,6 +281,9 @@ def update(
     last linearisation. With `splits` > 1 the measurement is assimilated as `splits`
     sequential sub-updates with covariances R / beta_j (`split_weights`), each re-linearised
     at the current estimate. For a linear model both options give exactly the plain update.
+    With `bounds` = (lo, hi) each sub-update of a sample with at least one measured entry is
+    followed by the PDF truncation of the state to lo <= x <= hi
+    (`filters.constraints.truncate`).
 
     Returns:
         (x_post, P_post, UpdateInfo). The innovation, S, log-likelihood and NIS are those
@@ -306,7 +324,14 @@ def update(
             _, _, K = gain(P, H, R_sub)
             x = x_ref + K @ (y - H @ (x_ref - x))
         IKH = eye - K @ H
-        return x, symmetrize(IKH @ P @ IKH.T + K @ R_sub @ K.T)
+        P = symmetrize(IKH @ P @ IKH.T + K @ R_sub @ K.T)
+        if bounds is None:
+            return x, P
+        # Only after a real update: a sample with nothing measured leaves (x, P) as they are,
+        # so the constraint is not applied twice (e.g. at a chunk seam of `logs.estimate`).
+        x_c, P_c = truncate(x, P, *bounds)
+        measured = jnp.any(present)
+        return jnp.where(measured, x_c, x), jnp.where(measured, P_c, P)
 
     if splits == 1:
         x, P = sub_update(x, P, R_eff, y_prior, H_prior)
@@ -393,6 +418,12 @@ def run_filter(
     """
     options = FilterOptions() if options is None else options
     _check_run_inputs(model, x0, P0, ts, us, zs)
+    bounds = model.state_bounds() if options.constrain else None
+    if options.constrain and bounds is None:
+        raise ValueError(
+            f"FilterOptions(constrain=True) needs state bounds, but {type(model).__name__}"
+            ".state_bounds() returns None."
+        )
     ts = jnp.asarray(ts, float)
     x0 = jnp.asarray(x0, float)
     P0 = jnp.asarray(P0, float)
@@ -409,7 +440,7 @@ def run_filter(
             x_pred, P_pred = predict(model, carry.x, carry.P, u_hold, dt, substeps=options.substeps)
             x_post, P_post, info = update(
                 model, x_pred, P_pred, z, u, iterations=options.iterations, splits=splits,
-                split_ratio=options.split_ratio,
+                split_ratio=options.split_ratio, bounds=bounds,
             )  # fmt: skip
             healthy = (
                 jnp.all(jnp.isfinite(x_post))

@@ -13,6 +13,7 @@ the filter follow a change of road friction.
 """
 
 import jax.numpy as jnp
+import numpy as np
 
 from .._types import Array, Float, ScalarLike
 from ..sensors import DEFAULT_R0, as_covariance
@@ -31,6 +32,9 @@ ESTIMATE_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr", "lam")
 ND_MEASURED = (0, 3, 4)  # rows r, ax, ay of the 5-sensor vector z
 THESIS_P0 = 1e6
 THESIS_LAMBDA0 = 1.1
+# Physical bounds of the ND states for `state_bounds` [m, m/s, rad, rad/s, -]: |z_s| within
+# the suspension travel, |theta| (11 deg), the rates, and lambda within (ice, dry road].
+ND_BOUNDS = {"z_s": 0.2, "z_s_dot": 2.0, "theta": 0.2, "theta_dot": 2.0, "lam": (0.02, 1.5)}
 
 
 class NonlinearDeterministicModel(AbstractDesignModel):
@@ -143,6 +147,18 @@ class NonlinearDeterministicModel(AbstractDesignModel):
             & (jnp.abs(x[5]) < 10.0)
             & (jnp.abs(x[7]) < 100.0)
         )
+
+    def state_bounds(self):
+        # Physical ranges (used with FilterOptions(constrain=True)): a passenger car's
+        # suspension travel and pitch, their rates, and a friction scale between ice and
+        # the best dry road. vx, vy and r are left free. NumPy constants: the core skips
+        # the unbounded states at trace time.
+        b = ND_BOUNDS
+        lo = np.array([-np.inf] * 3 + [-b["z_s"], -b["z_s_dot"], -b["theta"], -b["theta_dot"]]
+                      + [b["lam"][0]])  # fmt: skip
+        hi = np.array([np.inf] * 3 + [b["z_s"], b["z_s_dot"], b["theta"], b["theta_dot"]]
+                      + [b["lam"][1]])  # fmt: skip
+        return lo, hi
 
     def signals(
         self, delta: Float[Array, " T"], Tb: Float[Array, " T"] | None, z: Float[Array, "T 5"]
