@@ -11,6 +11,7 @@ import scipy.linalg
 from vke_jax.estimators import CONTINUOUS_ND_SUSPENSION_P0, default_nd_model
 from vke_jax.filters.continuous import (
     ContinuousSolveError,
+    _error_norm,
     check_solves,
     failure_message,
     run_continuous_filter,
@@ -175,21 +176,21 @@ def test_continuous_nd_does_not_diverge_on_the_thesis_maneuver(thesis_traj):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("e", THESIS_OFFSETS)
-def test_continuous_nd_does_not_diverge_over_16_seeds(thesis_traj, e):
-    # One offset (16 lanes) per batch: see the next test for the 64-lane batch.
-    _check_nd(_nd_batch(thesis_traj, seeds=16, offsets=(e,)))
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="known: every solve of a 64-lane batch (16 seeds x 4 "
-    "offsets in one vmap) stalls at t ~ 3-11 ms and exhausts max_steps, while "
-    "the same runs in batches of <= 16 lanes succeed; cause not found yet",
-)
-def test_continuous_nd_in_one_64_lane_batch(thesis_traj):
+def test_continuous_nd_does_not_diverge_over_16_seeds_at_four_offsets(thesis_traj):
+    # All 64 runs in one vmapped solve, as `vke reproduce --mode continuous` runs them.
     _check_nd(_nd_batch(thesis_traj, seeds=16, max_steps=8_000))
+
+
+@pytest.mark.parametrize("lanes", [1, 64, 128])
+def test_error_norm_counts_nan_as_infinite_at_every_batch_size(lanes):
+    # XLA's CPU max-reduction dropped NaN at >= 64 vmapped lanes (an all-NaN error became
+    # -inf, which diffrax accepts): every 64-lane continuous solve then froze its step size.
+    error = np.full((lanes, 72), np.nan)
+    error[::2, :5] = 3.0
+    error[1::4] = -2.0
+    norm = np.asarray(jax.jit(jax.vmap(_error_norm))(jnp.asarray(error)))
+    expected = np.where(np.isnan(error).any(axis=1), np.inf, np.abs(error).max(axis=1))
+    np.testing.assert_array_equal(norm, expected)
 
 
 def test_explicit_solver_choice_is_honoured():

@@ -191,9 +191,15 @@ def check_solves(stats: ContinuousStats, *, labels=None) -> None:
 def _error_norm(error):
     # ode45's per-component (max) test. A step through an undefined region (an infinite
     # stage derivative, see `_vector_field`) has a NaN error; diffrax would then propose a
-    # NaN step and stall, so it counts as infinite: rejected, and the step shrinks.
-    value = jnp.max(jnp.asarray([jnp.max(jnp.abs(leaf)) for leaf in jax.tree.leaves(error)]))
-    return jnp.where(jnp.isnan(value), jnp.inf, value)
+    # NaN step and stall, so it counts as infinite: rejected, and the step shrinks. The NaN
+    # is replaced before the reduction: XLA's CPU max-reduction does not always propagate
+    # NaN (in a 64-lane vmapped solve an all-NaN error reduced to -inf, which diffrax
+    # accepted, and every step after it kept the same size).
+    def leaf_max(leaf):
+        magnitude = jnp.abs(leaf)
+        return jnp.max(jnp.where(jnp.isnan(magnitude), jnp.inf, magnitude), initial=0.0)
+
+    return jnp.max(jnp.stack([leaf_max(leaf) for leaf in jax.tree.leaves(error)]))
 
 
 def _step_time(t, y, args):
