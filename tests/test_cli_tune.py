@@ -15,7 +15,7 @@ def tuned_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("tune")
     code = main(["tune", "--filter", "ls", "--tune", "q,r", "--loss", "rmse", "--rate", "100",
                  "--train-seeds", "2", "--test-seeds", "2", "--steps", "3", "--lr", "0.2",
-                 "--out", str(out), "--no-progress"])  # fmt: skip
+                 "--scales", "vy=0.05", "--out", str(out), "--no-progress"])  # fmt: skip
     assert code == 0
     return out
 
@@ -26,6 +26,7 @@ def test_writes_params_report_and_figure(tuned_dir):
         assert key in report
     assert set(report["train"]) == {"before", "after"} == set(report["test"])
     assert report["steps"] == 3 and report["loss"] == "rmse"
+    assert report["scales"]["vy"] == 0.05 and report["scales"]["vx"] == 0.1
     assert report["train"]["after"] < report["train"]["before"]
     assert set(report["rmse_test_after"]) == {"vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr"}
     assert os.path.getsize(tuned_dir / "tuning.png") > 1000
@@ -56,6 +57,18 @@ def test_bad_input_exits_2(tmp_path, capsys, argv, message):
         base[flag] = value
     args = ["tune"] + [x for kv in base.items() for x in kv]
     assert main(args) == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "scales, message",
+    [("vz=1", "unknown --scales key 'vz'"), ("vx=0", "--scales vx must be > 0"),
+     ("vx=fast", "--scales vx needs a number")],
+)  # fmt: skip
+def test_bad_scales_are_named(tmp_path, capsys, scales, message):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["tune", "--filter", "ls", "--tune", "q", "--scales", scales, "--out", str(tmp_path)])
+    assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
 
 

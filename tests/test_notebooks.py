@@ -18,9 +18,9 @@ nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
-# 03 compiles gradients through the ND filter: 2.5-3.5 min on a loaded 2-core machine, which
-# would put the four notebooks over ~4 minutes together, so it runs with `-m slow` only.
-SLOW = {"03_gradient_tuning"}
+# Every notebook runs in CI (issue 6). 03 compiles gradients through the LS and ND filters,
+# the longest of the four (~2.5 min in fast mode on a loaded 2-core machine).
+SLOW: set[str] = set()
 PARAMS = [pytest.param(p, marks=[pytest.mark.slow] if p.stem in SLOW else [], id=p.stem)
           for p in NOTEBOOKS]  # fmt: skip
 KERNEL = "vke-test-python3"

@@ -363,6 +363,8 @@ def preset_trainables(filter_kind: str, targets: Sequence[str]) -> list[Trainabl
     - "burckhardt" (ND only): c2 and c3 of the filter's tire model. c1 is frozen: c1 and
       the estimated lambda only appear as their product (which sets the friction peak), so
       the identifiable quantities are the shape, c2 and c3/c1, which the report gives.
+      (Exact in the force model; in the filter the lambda state's prior lambda0 = 1 and its
+      bounds break the symmetry, so a wrong frozen c1 biases the fitted shape.)
     - "lambda-noise" (ND only): the random-walk intensity Q[7, 7] of lambda.
     """
     out = []

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..estimators import ESTIMATE_NAMES, default_nd_model, run_ls, run_nd, truth_of
 from ..filters.linear_stochastic import LinearStochasticModel
-from ..fitting import TUNE_TARGETS, TuningBatch, fit, make_loss, preset_trainables
+from ..fitting import DEFAULT_SCALES, TUNE_TARGETS, TuningBatch, fit, make_loss, preset_trainables
 from ..io import ensure_writable_dir, save_filter_params, write_json
 from ..maneuvers import ThesisManeuver
 from ..metrics import rmse, window_mask
@@ -37,6 +37,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--loss", choices=("rmse", "nll", "nees"), default="rmse")
     p.add_argument("--init", type=_init, default={},
                    help="starting values, e.g. c1=0.8,c2=20,c3=0.3 or q_lambda=1e-4")  # fmt: skip
+    p.add_argument("--scales", type=_scales, default={},
+                   help="rmse loss: the error per quantity that counts as one unit, in its SI "
+                   "unit, e.g. vx=0.02,vy=0.02 (defaults: 0.1 m/s, 0.01 rad/s, 100 N); a "
+                   "smaller scale weighs that quantity more")  # fmt: skip
     p.add_argument("--train-seeds", type=int, default=4)
     p.add_argument("--test-seeds", type=int, default=4)
     p.add_argument("--steps", type=int, default=60)
@@ -57,19 +61,34 @@ def _targets(text: str) -> tuple[str, ...]:
     return values
 
 
-def _init(text: str) -> dict[str, float]:
+def _key_values(text: str, flag: str, allowed) -> dict[str, float]:
+    """Parse "k1=v1,k2=v2" into floats, naming the flag and the bad key or value."""
     out = {}
     for item in (v for v in text.split(",") if v.strip()):
         key, _, value = item.partition("=")
         key = key.strip()
-        if key not in INIT_KEYS:
-            raise argparse.ArgumentTypeError(f"unknown --init key {key!r}; use {INIT_KEYS}")
+        if key not in allowed:
+            raise argparse.ArgumentTypeError(
+                f"unknown {flag} key {key!r}; use {', '.join(allowed)}"
+            )
         try:
             out[key] = float(value)
         except ValueError:
             raise argparse.ArgumentTypeError(
-                f"--init {key} needs a number, got {value!r}"
+                f"{flag} {key} needs a number, got {value!r}"
             ) from None
+    return out
+
+
+def _init(text: str) -> dict[str, float]:
+    return _key_values(text, "--init", INIT_KEYS)
+
+
+def _scales(text: str) -> dict[str, float]:
+    out = _key_values(text, "--scales", ESTIMATE_NAMES)
+    for key, value in out.items():
+        if not (np.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"--scales {key} must be > 0, got {value:g}")
     return out
 
 
@@ -170,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"simulating; {args.train_seeds} training and {args.test_seeds} held-out seeds")
     _, train, test = tuning_batches(args.train_seeds, args.test_seeds, args.e, args.rate,
                                     args.duration)  # fmt: skip
-    loss = make_loss(args.loss, args.filter)
+    loss = make_loss(args.loss, args.filter, scales=args.scales)
     loss_jit = jax.jit(loss)
     before = {"train": float(loss_jit(model0, train)), "test": float(loss_jit(model0, test))}
     print(f"tuning {', '.join(t.name for t in trainables)} by the {args.loss} loss")
@@ -187,6 +206,7 @@ def run(args: argparse.Namespace) -> int:
         "rmse_test_before": held_out_rmse(args.filter, model0, test),
         "rmse_test_after": held_out_rmse(args.filter, result.params, test),
         "steps": result.steps,
+        "scales": {**DEFAULT_SCALES, **args.scales} if args.loss == "rmse" else None,
         "message": result.message,
         "wall_s": time.perf_counter() - start,
         "tuned": {t.name: np.asarray(t.get(result.params)) for t in trainables},
