@@ -6,7 +6,7 @@ Throughput is B / (time of the chunks after compiling), the simulation, sensors,
 metrics of every run included. With --devices 2 the same table is measured again on 2 CPU
 devices in a subprocess (`jax_num_cpu_devices` must be set before JAX starts), and the
 ratio of the two throughputs is printed: both are measured in this invocation, on this
-machine.
+machine. Peak memory is the process's resident high-water mark after each batch size.
 
 Run:  python benchmarks/bench_montecarlo.py [--batches 1 16 128 1024] [--estimators nd]
       [--devices 2] [--max-chunk 128]
@@ -14,6 +14,7 @@ Run:  python benchmarks/bench_montecarlo.py [--batches 1 16 128 1024] [--estimat
 
 import argparse
 import json
+import resource
 import subprocess
 import sys
 
@@ -44,20 +45,26 @@ def measure(batches, estimators, max_chunk, devices):
         else:
             run_s = result.run_s
         diverged = sum(int(result.per_run[n]["diverged"].sum()) for n in estimators)
+        # The process's high-water mark so far (Linux: KiB): batches run in increasing size,
+        # so a flat column means memory does not grow with the number of chunks.
+        peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2.0**20
         rows.append({"B": B, "chunk": chunk, "compile_s": result.compile_s, "run_s": run_s,
-                     "runs_per_s": B / run_s, "diverged": diverged})  # fmt: skip
+                     "runs_per_s": B / run_s, "diverged": diverged,
+                     "peak_rss_GiB": peak_gib})  # fmt: skip
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     return rows
 
 
 def table(rows, devices, baseline=None) -> str:
     lines = [f"devices = {devices}",
-             "| B | chunk | compile [s] | run [s] | runs/s | vs 1 device | diverged |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
+             "| B | chunk | compile [s] | run [s] | runs/s | vs 1 device | diverged "
+             "| peak RSS [GiB] |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for i, r in enumerate(rows):
         ratio = "" if baseline is None else f"{r['runs_per_s'] / baseline[i]['runs_per_s']:.2f}x"
         lines.append(f"| {r['B']} | {r['chunk']} | {r['compile_s']:.1f} | {r['run_s']:.2f} | "
-                     f"{r['runs_per_s']:.1f} | {ratio} | {r['diverged']} |")  # fmt: skip
+                     f"{r['runs_per_s']:.1f} | {ratio} | {r['diverged']} | "
+                     f"{r['peak_rss_GiB']:.2f} |")  # fmt: skip
     return "\n".join(lines)
 
 
