@@ -122,9 +122,8 @@ def test_nd_32_runs_uniform_offsets(batch32, base):
     _assert_runs_close({k: v[BASE] for k, v in run.items()}, base.per_run["nd"], rtol=0.0)
 
 
-@pytest.mark.slow
 def test_nd_256_runs_uniform_offsets():
-    """256 default ND runs, e ~ U[0, 1]: zero diverged, zero NaN (about 20-40 s)."""
+    """256 default ND runs, e ~ U[0, 1] (issue 4's regular-suite check): zero diverged, zero NaN."""
     e = np.asarray(jax.random.uniform(jax.random.key(8), (256,)), float)
     start = time.perf_counter()
     result = monte_carlo(e, **ND)
