@@ -26,16 +26,16 @@ import argparse
 import os
 import time
 
+import bench_filters  # a sibling script: benchmarks/ is on sys.path when run
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import vke_jax as vke
-from vke_jax.estimators import default_nd_model, run_ls, run_nd
+from vke_jax.estimators import default_nd_model, run_nd
 from vke_jax.filters.ekf import FilterOptions
-from vke_jax.filters.linear_stochastic import LinearStochasticModel
 
-E = 0.1
+E = bench_filters.E  # the same runs as bench_filters.py
 
 
 def flops_of(compiled) -> float:
@@ -74,22 +74,16 @@ def ceiling(repeats):
 
 
 def programs(traj):
-    ls_model, nd_model = LinearStochasticModel(), default_nd_model()
-    plain = FilterOptions()
-
-    def ls(key):
-        run = run_ls(traj, vke.sample_sensors(traj, key=key), E, model=ls_model)
-        return run.estimate, run.diverged
-
-    def nd(key):
-        run = run_nd(traj, vke.sample_sensors(traj, key=key), E, model=nd_model)
-        return run.estimate, run.diverged
+    """`bench_filters.py`'s `ls` and `nd` programs, and `nd-plain`: the default ND model with
+    the plain update everywhere (`FilterOptions()`)."""
+    shared = bench_filters.programs(traj)
+    nd_model, plain = default_nd_model(), FilterOptions()
 
     def nd_plain(key):
         run = run_nd(traj, vke.sample_sensors(traj, key=key), E, model=nd_model, options=plain)
         return run.estimate, run.diverged
 
-    return {"ls": ls, "nd": nd, "nd-plain": nd_plain}
+    return {"ls": shared["ls"], "nd": shared["nd"], "nd-plain": nd_plain}
 
 
 def main():

@@ -1,7 +1,10 @@
 """Shared test helpers. `tree_allclose` is the one place that owns comparison tolerances."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+
+from vke_jax.filters.ekf import AbstractDesignModel
 
 # Default tolerances: "equal up to float64 round-off accumulated over a computation".
 RTOL = 1e-10
@@ -35,3 +38,24 @@ def tree_allclose(a, b, rtol: float = RTOL, atol: float = ATOL) -> bool:
             )
             ok = False
     return ok
+
+
+class ScalarModel(AbstractDesignModel):
+    """One state x, measured directly (z = x), unit Q and R: subclasses give `dynamics`."""
+
+    @property
+    def state_names(self):
+        return ("x",)
+
+    @property
+    def measurement_names(self):
+        return ("z",)
+
+    def measurement(self, x, u):
+        return x
+
+    def process_noise(self):
+        return jnp.eye(1)
+
+    def measurement_noise(self):
+        return jnp.eye(1)

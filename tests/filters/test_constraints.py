@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import scipy.integrate
 import scipy.stats
+from helpers import ScalarModel
 
 from vke_jax.filters.constraints import truncate, truncated_moments
-from vke_jax.filters.ekf import AbstractDesignModel, FilterOptions, run_filter
+from vke_jax.filters.ekf import FilterOptions, run_filter
 from vke_jax.filters.nonlinear_deterministic import NonlinearDeterministicModel
 
 moments = jax.jit(truncated_moments)
@@ -99,28 +100,11 @@ def test_constrained_nd_filter_keeps_its_states_in_bounds():
     assert np.all(np.asarray(result.P_diag) > 0)
 
 
-class Unbounded(AbstractDesignModel):
+class Unbounded(ScalarModel):
     """x' = -x, z = x: a model with no state bounds."""
-
-    @property
-    def state_names(self):
-        return ("x",)
-
-    @property
-    def measurement_names(self):
-        return ("x",)
 
     def dynamics(self, x, u):
         return -x
-
-    def measurement(self, x, u):
-        return x
-
-    def process_noise(self):
-        return jnp.eye(1)
-
-    def measurement_noise(self):
-        return jnp.eye(1)
 
 
 def test_constrain_without_bounds_is_an_error():

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import jaxtyping
 import numpy as np
 import pytest
-from helpers import tree_allclose
+from helpers import ScalarModel, tree_allclose
 from jax.test_util import check_grads
 
 from vke_jax.filters.ekf import AbstractDesignModel, FilterOptions, run_filter, update
@@ -69,28 +69,11 @@ def linear_model(**changes):
     return LinearModel(**{k: jnp.asarray(v, float) for k, v in values.items()})
 
 
-class Divergent(AbstractDesignModel):
+class Divergent(ScalarModel):
     """x_dot = x^2 (finite-time blow-up from x > 0), z = x: explodes from a large x0."""
-
-    @property
-    def state_names(self):
-        return ("x",)
-
-    @property
-    def measurement_names(self):
-        return ("z",)
 
     def dynamics(self, x, u):
         return x**2
-
-    def measurement(self, x, u):
-        return x
-
-    def process_noise(self):
-        return jnp.eye(1)
-
-    def measurement_noise(self):
-        return jnp.eye(1)
 
 
 def reference_kf(model, x0, P0, ts, us, zs, substeps=1):
