@@ -99,11 +99,14 @@ def test_gradients_agree_with_central_differences(short_traj, kind, filter_kind,
     g = np.asarray(grads[name]).ravel()
     for flat in np.argsort(-np.abs(g))[:2]:  # the two most sensitive entries
         index = np.unravel_index(flat, np.shape(theta[name]))
-        # Reverse mode (through the checkpointed scan) against forward mode: exact.
-        tangent = jax.tree.map(jnp.zeros_like, theta)
-        tangent[name] = tangent[name].at[index].set(1.0)
-        forward = float(jax.jvp(f, (theta,), (tangent,))[1])
-        assert abs(g[flat] - forward) <= 1e-8 * abs(forward) + 1e-12
+        if filter_kind == "ls":
+            # Reverse mode (through the checkpointed scan) against forward mode: exact. (For
+            # ND the forward-mode program costs ~50 s more compile in CI; the differences
+            # below check it.)
+            tangent = jax.tree.map(jnp.zeros_like, theta)
+            tangent[name] = tangent[name].at[index].set(1.0)
+            forward = float(jax.jvp(f, (theta,), (tangent,))[1])
+            assert abs(g[flat] - forward) <= 1e-8 * abs(forward) + 1e-12
         # Against finite differences: the best of a few steps (see _central_difference).
         fd = [float(_central_difference(f, theta, name, index, h)) for h in (1e-2, 3e-3, 1e-3)]
         error = min(abs(g[flat] - d) for d in fd)
@@ -174,13 +177,48 @@ def test_early_stopping():
     assert result.steps == 4 and "early" in result.message
 
 
+def test_frozen_trainables_stay_and_share_the_compiled_gradient():
+    from vke_jax import fitting
+
+    params = {"a": 2.0, "b": jnp.array(3.0)}  # a Python float leaf, as from eqx.tree_at
+    trainables = (Trainable("a", lambda p: p["a"], "identity"),
+                  Trainable("b", lambda p: p["b"], "identity"))  # fmt: skip
+
+    def loss(p, batch):
+        return (p["a"] - 1.0) ** 2 + (p["b"] - 1.0) ** 2
+
+    only_b = fit(params, trainables, loss, None, learning_rate=0.1, steps=30, frozen=("a",),
+                 progress=False)  # fmt: skip
+    assert float(only_b.params["a"]) == 2.0 and float(only_b.params["b"]) < 2.5
+    np.testing.assert_array_equal(only_b.history["a"], 2.0)
+    traced = fitting._value_and_grad._cached._cache_size()
+    only_a = fit(params, trainables, loss, None, learning_rate=0.1, steps=30, frozen=("b",),
+                 progress=False)  # fmt: skip
+    assert float(only_a.params["b"]) == 3.0 and float(only_a.params["a"]) < 1.5
+    assert fitting._value_and_grad._cached._cache_size() == traced  # no new trace
+    with pytest.raises(ValueError, match=r"frozen names \['c'\] are not trainables"):
+        fit(params, trainables, loss, None, frozen=("c",), progress=False)
+    with pytest.raises(ValueError, match="every trainable is frozen"):
+        fit(params, trainables, loss, None, frozen=("a", "b"), progress=False)
+
+
+def test_friction_curve_error_sees_only_the_shape():
+    from vke_jax.metrics import friction_curve_error
+
+    true = vk.BurckhardtParams()
+    same_shape = vk.BurckhardtParams(c1=0.8, c2=26.0, c3=0.2)  # c1 and c3 scaled alike
+    assert friction_curve_error(true, true) == 0.0
+    assert friction_curve_error(same_shape, true) < 1e-12
+    assert 0.05 < friction_curve_error(vk.BurckhardtParams(c1=1.0, c2=38.4, c3=0.032), true)
+
+
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=False,
-    reason="known (issue 5): with the ND default from the thesis' P0 = 1e6 and state bounds, "
-    "Adam on the NLL from c2 = 20, c3 = 0.3 (c1 frozen at 0.8) drifts to c2 ~ 38-40, "
-    "c3 -> 0.02-0.07 (curve error 0.13 against 0.05): c1 and lambda do not trade off exactly "
-    "in the filter (NLL -4.13 at c1 = 0.8 with the true shape, -4.42 at the true c1)",
+    reason="known (issue 5): Adam on the NLL from c2 = 20, c3 = 0.3 (c1 frozen at 0.8) drifts "
+    "to c2 ~ 38-40, c3 -> 0.02-0.07 (curve error 0.13 against 0.05): the default ND filter's "
+    "NLL is lower there than at the true curve even with the true c1 (-4.59 vs -4.42 per "
+    "sample), mostly from the samples right after the friction drop at 0.6 s",
 )
 def test_nd_burckhardt_shape_recovered_by_nll(thesis_traj_250):
     """Demonstration 2 at a small size: from c1=0.8, c2=20, c3=0.3, NLL alone (no truth)."""

@@ -36,10 +36,12 @@ def kernel_env(tmp_path_factory):
         "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
         "display_name": "vke_jax test kernel", "language": "python",
     }))  # fmt: skip
-    saved = {k: os.environ.get(k) for k in ("JUPYTER_PATH", "VKE_NOTEBOOK_FAST", "MPLBACKEND")}
+    keys = ("JUPYTER_PATH", "VKE_NOTEBOOK_FAST", "MPLBACKEND", "VKE_JAX_CACHE_DIR")
+    saved = {k: os.environ.get(k) for k in keys}
     os.environ["JUPYTER_PATH"] = str(root) + os.pathsep + os.environ.get("JUPYTER_PATH", "")
     os.environ["VKE_NOTEBOOK_FAST"] = "1"
     os.environ["MPLBACKEND"] = "Agg"
+    os.environ["VKE_JAX_CACHE_DIR"] = str(root / "xla_cache")  # not the user's ~/.cache
     yield
     for k, v in saved.items():
         if v is None:

@@ -8,6 +8,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+from .compilation_cache import enable_compilation_cache  # noqa: E402
 from .estimators import (  # noqa: E402
     DEFAULT_ND_OPTIONS,
     ESTIMATE_NAMES,
@@ -91,6 +92,7 @@ __all__ = [
     "burckhardt_mu",
     "burckhardt_mu_over_s",
     "default_nd_model",
+    "enable_compilation_cache",
     "initial_state",
     "kinematic_estimate",
     "ls_initial_state",

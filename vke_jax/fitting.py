@@ -147,6 +147,25 @@ def apply_unconstrained(params, trainables: Sequence[Trainable], theta: dict[str
     return params
 
 
+def float_leaves_as_arrays(tree):
+    """`tree` with its Python-float leaves as float64 arrays.
+
+    `eqx.tree_at(..., 0.8)` leaves a Python float, which traces as a weak type: two models
+    that differ only in that would compile separate programs.
+    """
+    return jax.tree.map(lambda a: jnp.asarray(a, float) if isinstance(a, float) else a, tree)
+
+
+@eqx.filter_jit
+def _value_and_grad(theta, params, batch, loss, trainables):
+    # Module level, with `loss` and `trainables` static: fits with the same loss and
+    # trainables (another start, other frozen leaves) reuse one traced, compiled program.
+    def of_theta(th):
+        return loss(apply_unconstrained(params, trainables, th), batch)
+
+    return jax.value_and_grad(of_theta)(theta)
+
+
 class TuningBatch(eqx.Module):
     """Data to tune on: one true trajectory and S noisy sensor records with offsets.
 
@@ -247,6 +266,7 @@ def fit(
     steps: int = 100,
     patience: int | None = None,
     min_delta: float = 0.0,
+    frozen: Sequence[str] = (),
     progress: bool = True,
 ) -> FitResult:
     """Minimise `loss(params, batch)` over the trainable leaves by gradient descent.
@@ -260,6 +280,8 @@ def fit(
         learning_rate: used by the default optimiser, > 0.
         steps: maximum number of steps, >= 1.
         patience: stop when the loss has not improved by `min_delta` for this many steps.
+        frozen: names of trainables held at their start (their updates are zeroed): e.g.
+            fits of different leaves with one trainables list share one compiled program.
         progress: show a tqdm progress bar with the current loss.
 
     Returns:
@@ -281,13 +303,23 @@ def fit(
     z = getattr(batch, "z", None)
     if z is not None and np.shape(z)[0] == 0:
         raise ValueError("the training set is empty: give at least one seed.")
+    unknown = [n for n in frozen if n not in names]
+    if unknown:
+        raise ValueError(f"frozen names {unknown} are not trainables; these are: {names}.")
+    if set(frozen) == set(names):
+        raise ValueError("every trainable is frozen: nothing to tune.")
     optimizer = optax.adam(learning_rate) if optimizer is None else optimizer
+    if frozen:
+        labels = {n: "frozen" if n in frozen else "tuned" for n in names}
+        optimizer = optax.multi_transform(
+            {"tuned": optimizer, "frozen": optax.set_to_zero()}, labels
+        )
+    trainables = tuple(trainables)
+    params = float_leaves_as_arrays(params)
     theta = initial_unconstrained(params, trainables)
 
-    @eqx.filter_jit
     def value_and_grad(theta, params, batch):
-        return jax.value_and_grad(lambda th: loss(apply_unconstrained(params, trainables, th),
-                                                  batch))(theta)  # fmt: skip
+        return _value_and_grad(theta, params, batch, loss, trainables)
 
     # optax mixes int32 step counts with floats; allow that even when the caller runs JAX
     # with strict dtype promotion.
@@ -341,7 +373,9 @@ def fit(
         bar.close()
     final_loss = last_good_loss
     if ok:
-        final_loss = float(loss(apply_unconstrained(params, trainables, theta), batch))
+        # The compiled value_and_grad, not a fresh compile of the loss alone (which costs as
+        # much as several steps for the ND filter).
+        final_loss = float(value_and_grad(theta, params, batch)[0])
         if not np.isfinite(final_loss):
             ok, message = (
                 False,
@@ -363,8 +397,9 @@ def preset_trainables(filter_kind: str, targets: Sequence[str]) -> list[Trainabl
     - "burckhardt" (ND only): c2 and c3 of the filter's tire model. c1 is frozen: c1 and
       the estimated lambda only appear as their product (which sets the friction peak), so
       the identifiable quantities are the shape, c2 and c3/c1, which the report gives.
-      (Exact in the force model; in the filter the lambda state's prior lambda0 = 1 and its
-      bounds break the symmetry, so a wrong frozen c1 biases the fitted shape.)
+      (Exact in the force model. The default ND filter's NLL is not lowest at the true
+      shape, though: with the thesis manoeuvre it prefers a stiffer, flatter curve, c2 ~ 38,
+      mostly because of the samples right after the friction drop.)
     - "lambda-noise" (ND only): the random-walk intensity Q[7, 7] of lambda.
     """
     out = []

@@ -24,3 +24,22 @@ def rmse(
     """
     w = mask.astype(estimate.dtype)[:, None]
     return jnp.sqrt(jnp.sum(w * (estimate - truth) ** 2, axis=0) / jnp.sum(w))
+
+
+def friction_curve_error(tire, true_tire, s_max: float = 0.3, points: int = 301) -> float:
+    """Largest gap between two normalised Burckhardt curves mu(s) / max(mu) on [0, s_max].
+
+    The normalised curve is what NLL tuning can identify (c1 only scales it, like lambda).
+
+    Args:
+        tire, true_tire: `BurckhardtParams` (c1, c2, c3). s_max: largest resultant slip [-].
+        points: samples of s.
+
+    Returns:
+        max |mu/max(mu) - mu_true/max(mu_true)| over the samples [-].
+    """
+    from .vehicle.tire import burckhardt_mu
+
+    s = jnp.linspace(0.0, s_max, points)
+    mu, mu_true = burckhardt_mu(s, tire), burckhardt_mu(s, true_tire)
+    return float(jnp.max(jnp.abs(mu / jnp.max(mu) - mu_true / jnp.max(mu_true))))

@@ -149,3 +149,42 @@ def reproduction_figures(rep, truth, out_dir) -> list[str]:
             os.path.join(out_dir, f"fig_forces_{tag}.png"),
         ))  # fmt: skip
     return paths
+
+
+def plot_friction_curves(tires: dict, path, s_max: float = 0.3):
+    """Normalised Burckhardt curves mu(s) / max(mu) on [0, s_max], one line per label.
+
+    Args:
+        tires: {label: BurckhardtParams}. path: PNG to write. s_max: largest slip [-].
+    """
+    from .vehicle.tire import burckhardt_mu
+
+    s = np.linspace(0.0, s_max, 301)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for label, tire in tires.items():
+        mu = np.asarray(burckhardt_mu(s, tire))
+        ax.plot(s, mu / mu.max(), label=label)
+    ax.set_xlabel("resultant slip s [-]")
+    ax.set_ylabel("mu(s) / max mu")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return _save(fig, path)
+
+
+def plot_lambda(ts, lam_true, estimates: dict, path):
+    """Lambda estimates against the true friction scale over time.
+
+    Args:
+        ts: (T,) [s]. lam_true: (T,) [-]. estimates: {label: (T,) lambda estimate}.
+        path: PNG to write.
+    """
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(np.asarray(ts), np.asarray(lam_true), "k", lw=2, label="true")
+    for label, lam in estimates.items():
+        ax.plot(np.asarray(ts), np.asarray(lam), label=label)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("lambda [-]")
+    ax.set_ylim(0.0, 1.6)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return _save(fig, path)

@@ -1,6 +1,7 @@
 """`vke tune`: tune filter parameters by gradient through the simulated-and-filtered runs."""
 
 import argparse
+import functools
 import os
 import time
 
@@ -10,10 +11,18 @@ import numpy as np
 
 from ..estimators import ESTIMATE_NAMES, default_nd_model, run_ls, run_nd, truth_of
 from ..filters.linear_stochastic import LinearStochasticModel
-from ..fitting import DEFAULT_SCALES, TUNE_TARGETS, TuningBatch, fit, make_loss, preset_trainables
+from ..fitting import (
+    DEFAULT_SCALES,
+    TUNE_TARGETS,
+    TuningBatch,
+    fit,
+    float_leaves_as_arrays,
+    make_loss,
+    preset_trainables,
+)
 from ..io import ensure_writable_dir, save_filter_params, write_json
 from ..maneuvers import ThesisManeuver
-from ..metrics import rmse, window_mask
+from ..metrics import friction_curve_error, rmse, window_mask
 from ..sensors import sample_sensors
 from ..vehicle.params import BurckhardtParams, VehicleParams
 from ..vehicle.plant import simulate
@@ -134,22 +143,42 @@ def tuning_batches(n_train, n_test, e, rate, duration):
 
 
 def held_out_rmse(filter_kind, model, batch, window=(0.5, 3.0)) -> dict[str, float]:
-    """Mean over the batch's seeds of the RMSE per quantity over `window`."""
-    runner = run_ls if filter_kind == "ls" else run_nd
-    traj = batch.traj
-    mask = window_mask(traj.ts, window)
+    """Mean over the batch's seeds of the RMSE per quantity over `window` [s].
 
-    @jax.jit
-    def per_seed(model, z, e):
-        return jax.vmap(lambda zz, ee: rmse(runner(traj, zz, ee, model=model).estimate,
-                                             truth_of(traj), mask))(z, e)  # fmt: skip
-
-    values = np.asarray(per_seed(model, batch.z, batch.e)).mean(axis=0)
+    Returns {"vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr"} in m/s, rad/s and N.
+    """
+    values = np.asarray(held_out_runs(filter_kind, model, batch, window)[0]).mean(axis=0)
     return {q: float(v) for q, v in zip(ESTIMATE_NAMES, values, strict=True)}
 
 
-def plot_history(history, trainables, path) -> None:
-    """PNG of the loss curve and of the tuned parameters' paths."""
+def held_out_runs(filter_kind, model, batch, window=(0.5, 3.0)):
+    """The filter with its default options on every record of `batch`.
+
+    One compiled program per filter kind and batch shape, shared by every model (so the
+    before/after comparisons of a tuning run compile once).
+
+    Returns:
+        (rmse, lam): (S, 7) RMSE per seed of [vx, vy, r, Fxf, Fyf, Fxr, Fyr] over `window`
+        [m/s, rad/s, N] and (S, T) the lambda estimates (NaN for LS).
+    """
+    model = float_leaves_as_arrays(model)
+    return _held_out(filter_kind, tuple(window), model, batch.traj, batch.z, batch.e)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _held_out(filter_kind, window, model, traj, z, e):
+    runner = run_ls if filter_kind == "ls" else run_nd
+    mask = window_mask(traj.ts, window)
+
+    def one(zz, ee):
+        run = runner(traj, zz, ee, model=model)
+        return rmse(run.estimate, truth_of(traj), mask), run.lam
+
+    return jax.vmap(one)(z, e)
+
+
+def plot_history(history, trainables, path) -> str:
+    """PNG of the loss curve and of the tuned parameters' paths; returns `path`."""
     from ..plots import plt
 
     fig, axes = plt.subplots(1 + len(trainables), 1, figsize=(7, 2.4 * (1 + len(trainables))))
@@ -170,6 +199,7 @@ def plot_history(history, trainables, path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+    return path
 
 
 def run(args: argparse.Namespace) -> int:
@@ -213,7 +243,11 @@ def run(args: argparse.Namespace) -> int:
     }
     if args.filter == "nd":
         tire = result.params.tire
-        report["identifiable"] = {"c2": float(tire.c2), "c3_over_c1": float(tire.c3 / tire.c1)}
+        report["identifiable"] = {
+            "c2": float(tire.c2),
+            "c3_over_c1": float(tire.c3 / tire.c1),
+            "curve_error": friction_curve_error(tire, BurckhardtParams()),
+        }
     write_json(os.path.join(out, "report.json"), report)
     plot_history(result.history, trainables, os.path.join(out, "tuning.png"))
     print(f"{result.message}; held-out loss {before['test']:.4g} -> {after['test']:.4g}; "
