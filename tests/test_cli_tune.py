@@ -82,3 +82,13 @@ def test_bad_params_file(tmp_path):
         load_filter_params(str(bad))
     with pytest.raises(ValueError, match="does not exist"):
         load_filter_params(str(tmp_path / "missing.json"))
+
+
+def test_rmse_table_lists_every_label_and_quantity():
+    from vke_jax.cli.tune import format_rmse_table
+
+    rows = {"before": {"vx": 0.4384, "vy": 0.5633}, "after": {"vx": 0.4346, "vy": 0.5639}}
+    lines = format_rmse_table(rows, names=("vx", "vy")).splitlines()
+    assert lines[0].split() == ["held-out", "RMSE", "vx", "vy"]
+    assert lines[1].split() == ["before", "0.4384", "0.5633"]
+    assert lines[2].split() == ["after", "0.4346", "0.5639"]

@@ -151,6 +151,19 @@ def held_out_rmse(filter_kind, model, batch, window=(0.5, 3.0)) -> dict[str, flo
     return {q: float(v) for q, v in zip(ESTIMATE_NAMES, values, strict=True)}
 
 
+def format_rmse_table(rows: dict, names=("vx", "vy", "Fxf", "Fyf", "Fxr", "Fyr")) -> str:
+    """A text table of RMSE figures: one row per label, one column per quantity.
+
+    Args:
+        rows: {label: {quantity: RMSE}} (as from `held_out_rmse`), in m/s, rad/s or N.
+        names: the quantities to show, in order.
+    """
+    lines = [f"{'held-out RMSE':24}" + "".join(f"{n:>10}" for n in names)]
+    for label, values in rows.items():
+        lines.append(f"{label:24}" + "".join(f"{values[n]:10.4g}" for n in names))
+    return "\n".join(lines)
+
+
 def held_out_runs(filter_kind, model, batch, window=(0.5, 3.0)):
     """The filter with its default options on every record of `batch`.
 
