@@ -12,14 +12,11 @@ cache). Every measurement runs in a fresh subprocess, so JAX's in-memory caches 
 
 Each program is measured three times: `cold` (no persistent cache), `populate` (a fresh,
 empty cache directory: compiles and writes the cache) and `warm` (a new process on the
-populated directory), with
-
-    jax.config.update("jax_compilation_cache_dir", tmpdir)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-
-set before anything compiles. The process start (interpreter launch until the first line of
-the script) and `import jax, vke_jax` are reported apart from the compile. Tracing and
+populated directory), with `vke_jax.enable_compilation_cache(tmpdir, min_compile_time_s=0)`
+(`jax_compilation_cache_dir`, `jax_persistent_cache_min_compile_time_secs = 0`,
+`jax_persistent_cache_min_entry_size_bytes = -1`) set before anything compiles. The
+process start (interpreter launch until the first line of the script) and `import jax,
+vke_jax` are reported apart from the compile. Tracing and
 lowering are not cached by the persistent cache (its key is the lowered program), so a warm
 start still pays them; "warm start" below is trace + lower + cache load + first run, import
 excluded (the import is also printed).
@@ -90,15 +87,13 @@ def child(program: str, cache: str | None, launched: float, batch: int) -> dict:
     compiler_log.setLevel(logging.DEBUG)
     start = time.perf_counter()
     import jax
-
-    if cache:
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     import jax.numpy as jnp
     import numpy as np
 
     import vke_jax as vke
+
+    if cache:  # every program: no minimum compile time
+        vke.enable_compilation_cache(cache, min_compile_time_s=0.0)
 
     out["import_s"] = time.perf_counter() - start
     out["cache_files_before"] = _count_files(cache)

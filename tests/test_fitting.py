@@ -19,7 +19,7 @@ from vke_jax.fitting import (
     make_loss,
     preset_trainables,
 )
-from vke_jax.metrics import rmse, window_mask
+from vke_jax.metrics import friction_curve_error, rmse, window_mask
 
 
 def _batch(traj, seeds, e=0.5):
@@ -203,8 +203,6 @@ def test_frozen_trainables_stay_and_share_the_compiled_gradient():
 
 
 def test_friction_curve_error_sees_only_the_shape():
-    from vke_jax.metrics import friction_curve_error
-
     true = vk.BurckhardtParams()
     same_shape = vk.BurckhardtParams(c1=0.8, c2=26.0, c3=0.2)  # c1 and c3 scaled alike
     assert friction_curve_error(true, true) == 0.0
@@ -232,12 +230,8 @@ def test_nd_burckhardt_shape_recovered_by_nll(thesis_traj_250):
                  learning_rate=0.1, steps=80, progress=False)  # fmt: skip
     assert result.ok
     tire = result.params.tire
-    s = np.linspace(0.0, 0.3, 301)
-    mu = np.asarray(vk.burckhardt_mu(jnp.asarray(s), tire))
-    true = np.asarray(vk.burckhardt_mu(jnp.asarray(s), vk.BurckhardtParams()))
-    start = np.asarray(vk.burckhardt_mu(jnp.asarray(s), wrong.tire))
-    error = np.abs(mu / mu.max() - true / true.max()).max()
-    error_start = np.abs(start / start.max() - true / true.max()).max()
+    error = friction_curve_error(tire, vk.BurckhardtParams())  # s in [0, 0.3]
+    error_start = friction_curve_error(wrong.tire, vk.BurckhardtParams())
     assert error < 0.05 and error < error_start, (error, error_start)
     assert abs(float(tire.c2) - 26.0) < abs(20.0 - 26.0)
 

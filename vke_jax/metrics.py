@@ -3,6 +3,7 @@
 import jax.numpy as jnp
 
 from ._types import Array, Bool, Float
+from .vehicle.tire import burckhardt_mu
 
 
 def window_mask(ts: Float[Array, " T"], window: tuple[float, float]) -> Bool[Array, " T"]:
@@ -26,6 +27,16 @@ def rmse(
     return jnp.sqrt(jnp.sum(w * (estimate - truth) ** 2, axis=0) / jnp.sum(w))
 
 
+def normalised_friction_curve(s: Float[Array, " n"], tire) -> Float[Array, " n"]:
+    """mu(s) / max(mu) over the given slips: the Burckhardt curve's shape, without c1's scale.
+
+    Args:
+        s: (n,) resultant slips [-]. tire: `BurckhardtParams`.
+    """
+    mu = burckhardt_mu(s, tire)
+    return mu / jnp.max(mu)
+
+
 def friction_curve_error(tire, true_tire, s_max: float = 0.3, points: int = 301) -> float:
     """Largest gap between two normalised Burckhardt curves mu(s) / max(mu) on [0, s_max].
 
@@ -38,8 +49,6 @@ def friction_curve_error(tire, true_tire, s_max: float = 0.3, points: int = 301)
     Returns:
         max |mu/max(mu) - mu_true/max(mu_true)| over the samples [-].
     """
-    from .vehicle.tire import burckhardt_mu
-
     s = jnp.linspace(0.0, s_max, points)
-    mu, mu_true = burckhardt_mu(s, tire), burckhardt_mu(s, true_tire)
-    return float(jnp.max(jnp.abs(mu / jnp.max(mu) - mu_true / jnp.max(mu_true))))
+    gap = normalised_friction_curve(s, tire) - normalised_friction_curve(s, true_tire)
+    return float(jnp.max(jnp.abs(gap)))

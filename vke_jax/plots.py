@@ -9,6 +9,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .estimators import ESTIMATE_NAMES  # noqa: E402
+from .metrics import normalised_friction_curve  # noqa: E402
 
 UNITS = {"vx": "m/s", "vy": "m/s", "r": "rad/s", "Fxf": "N", "Fyf": "N", "Fxr": "N", "Fyr": "N"}
 COLORS = {"ls": "tab:orange", "nd": "tab:blue", "nd_thesis": "tab:gray", "kinematic": "tab:green"}
@@ -157,13 +158,10 @@ def plot_friction_curves(tires: dict, path, s_max: float = 0.3):
     Args:
         tires: {label: BurckhardtParams}. path: PNG to write. s_max: largest slip [-].
     """
-    from .vehicle.tire import burckhardt_mu
-
     s = np.linspace(0.0, s_max, 301)
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for label, tire in tires.items():
-        mu = np.asarray(burckhardt_mu(s, tire))
-        ax.plot(s, mu / mu.max(), label=label)
+        ax.plot(s, np.asarray(normalised_friction_curve(s, tire)), label=label)
     ax.set_xlabel("resultant slip s [-]")
     ax.set_ylabel("mu(s) / max mu")
     ax.grid(alpha=0.3)
