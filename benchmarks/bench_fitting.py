@@ -7,6 +7,7 @@ beside it. Memory is XLA's own accounting of the compiled program (arguments, ou
 temporaries from `compiled.memory_analysis()`).
 
 Run: python benchmarks/bench_fitting.py [--batch 64] [--filter ls|nd] [--repeats 3]
+     [--variants reverse,plain,forward]
 """
 
 import argparse
@@ -14,6 +15,7 @@ import dataclasses
 import time
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 
 import vke_jax as vk
@@ -43,7 +45,9 @@ def _peak_bytes(compiled) -> float:
     return float(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes)
 
 
-def measure(filter_kind: str, batch_size: int, checkpoint: bool, repeats: int) -> dict:
+def measure(
+    filter_kind: str, batch_size: int, checkpoint: bool, repeats: int, gradient: str = "reverse"
+) -> dict:
     traj = vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.ThesisManeuver())
     keys = jax.vmap(jax.random.key)(jnp.arange(batch_size))
     z = jax.vmap(lambda k: vk.sample_sensors(traj, key=k))(keys)
@@ -62,13 +66,30 @@ def measure(filter_kind: str, batch_size: int, checkpoint: bool, repeats: int) -
     def f(th, batch):
         return loss(apply_unconstrained(model, trainables, th), batch)
 
+    if gradient == "reverse":
+        value_and_grad = jax.value_and_grad(f)
+    else:
+        # What `fit(..., gradient="forward")` runs: one tangent per trainable scalar.
+        flat, unravel = jax.flatten_util.ravel_pytree(theta)
+
+        def value_and_grad(th, batch):
+            def of_flat(v):
+                value = f(unravel(v), batch)
+                return value, value
+
+            grad, value = jax.jacfwd(of_flat, has_aux=True)(flat)
+            return value, grad
+
     fwd = jax.jit(f).lower(theta, batch).compile()
-    vag = jax.jit(jax.value_and_grad(f)).lower(theta, batch).compile()
+    start = time.perf_counter()
+    vag = jax.jit(value_and_grad).lower(theta, batch).compile()
+    compile_s = time.perf_counter() - start
     t_fwd = _best(lambda: fwd(theta, batch), repeats)
     t_vag = _best(lambda: vag(theta, batch), repeats)
     gib = 2.0**30
     return {"filter": filter_kind, "B": batch_size, "checkpoint": checkpoint,
-            "forward_s": t_fwd, "value_and_grad_s": t_vag, "ratio": t_vag / t_fwd,
+            "gradient": gradient, "grad_compile_s": compile_s, "forward_s": t_fwd,
+            "value_and_grad_s": t_vag, "ratio": t_vag / t_fwd,
             "forward_GiB": _peak_bytes(fwd) / gib, "grad_GiB": _peak_bytes(vag) / gib}  # fmt: skip
 
 
@@ -78,13 +99,20 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--filter", choices=("ls", "nd"), default="ls")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--variants", default="reverse,plain,forward",
+                        help="rows: reverse (checkpointed), plain (reverse, no checkpoint), "
+                        "forward (forward mode)")  # fmt: skip
     args = parser.parse_args()
-    print(f"{'filter':6} {'B':>5} {'ckpt':>5} {'fwd [s]':>9} {'v&g [s]':>9} {'ratio':>6} "
-          f"{'fwd GiB':>8} {'v&g GiB':>8}")  # fmt: skip
-    for checkpoint in (True, False):
-        r = measure(args.filter, args.batch, checkpoint, args.repeats)
-        print(f"{r['filter']:6} {r['B']:5d} {str(r['checkpoint']):>5} {r['forward_s']:9.3f} "
-              f"{r['value_and_grad_s']:9.3f} {r['ratio']:6.2f} {r['forward_GiB']:8.3f} "
+    variants = {"reverse": (True, "reverse"), "plain": (False, "reverse"),
+                "forward": (True, "forward")}  # fmt: skip
+    print(f"{'filter':6} {'B':>5} {'mode':>8} {'ckpt':>5} {'fwd [s]':>9} {'v&g [s]':>9} "
+          f"{'ratio':>6} {'compile':>8} {'fwd GiB':>8} {'v&g GiB':>8}")  # fmt: skip
+    for name in args.variants.split(","):
+        checkpoint, gradient = variants[name]
+        r = measure(args.filter, args.batch, checkpoint, args.repeats, gradient)
+        print(f"{r['filter']:6} {r['B']:5d} {r['gradient']:>8} {str(r['checkpoint']):>5} "
+              f"{r['forward_s']:9.3f} {r['value_and_grad_s']:9.3f} {r['ratio']:6.2f} "
+              f"{r['grad_compile_s']:8.1f} {r['forward_GiB']:8.3f} "
               f"{r['grad_GiB']:8.3f}")  # fmt: skip
 
 

@@ -92,3 +92,33 @@ def test_rmse_table_lists_every_label_and_quantity():
     assert lines[0].split() == ["held-out", "RMSE", "vx", "vy"]
     assert lines[1].split() == ["before", "0.4384", "0.5633"]
     assert lines[2].split() == ["after", "0.4346", "0.5639"]
+
+
+def test_nll_settings_defaults_and_overrides():
+    from vke_jax.cli.tune import nll_settings
+
+    nd = nll_settings("nd", "nll", None, None, 1000.0)
+    assert nd == {"dof": 5.0, "wheel_speed_smoothing_s": 0.036, "wheel_speed_smoothing": 37}
+    raw = nll_settings("nd", "nll", np.inf, 0.0, 250.0)  # --nll-dof gaussian, raw speeds
+    assert raw["dof"] is None and raw["wheel_speed_smoothing"] == 1
+    ls = nll_settings("ls", "nll", None, None, 250.0)
+    assert ls["dof"] is None and ls["wheel_speed_smoothing"] == 1
+    assert nll_settings("ls", "rmse", None, None, 250.0)["dof"] is None
+    with pytest.raises(ValueError, match="LS filter measures them"):
+        nll_settings("ls", "nll", None, 0.036, 250.0)
+    with pytest.raises(ValueError, match="apply to --loss nll only"):
+        nll_settings("nd", "rmse", 5.0, None, 250.0)
+
+
+@pytest.mark.parametrize(
+    "flag, value, message",
+    [("--nll-dof", "many", "--nll-dof needs a number or 'gaussian'"),
+     ("--nll-dof", "-1", "--nll-dof must be > 0"),
+     ("--smooth-wheel-speeds", "-0.1", "needs a time >= 0 s")],
+)  # fmt: skip
+def test_bad_nll_flags_are_named(tmp_path, capsys, flag, value, message):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["tune", "--filter", "nd", "--tune", "burckhardt", "--loss", "nll", flag, value,
+              "--out", str(tmp_path)])  # fmt: skip
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err

@@ -9,6 +9,7 @@ import pytest
 
 import vke_jax as vk
 from vke_jax.fitting import (
+    ROBUST_ND_NLL,
     Trainable,
     TuningBatch,
     _forward,
@@ -18,6 +19,9 @@ from vke_jax.fitting import (
     initial_unconstrained,
     make_loss,
     preset_trainables,
+    scale_tire_to_unit_c1,
+    smoothing_width,
+    student_t_nll,
 )
 from vke_jax.metrics import friction_curve_error, rmse, window_mask
 
@@ -167,6 +171,43 @@ def test_bad_arguments():
         preset_trainables("ls", ["burckhardt"])
     with pytest.raises(ValueError, match="loss must be"):
         make_loss("mae", "ls")
+    with pytest.raises(ValueError, match="dof is for the 'nll' loss"):
+        make_loss("rmse", "nd", dof=5.0)
+    with pytest.raises(ValueError, match="must be finite and > 0"):
+        make_loss("nll", "nd", dof=0.0)
+    with pytest.raises(ValueError, match="the LS filter measures them"):
+        make_loss("nll", "ls", wheel_speed_smoothing=9)
+    with pytest.raises(ValueError, match="odd positive"):
+        make_loss("nll", "nd", wheel_speed_smoothing=8)
+
+
+def test_student_t_nll_limits():
+    # Three samples: an ordinary one (NIS 3), an outlier (NIS 100) and one with nothing
+    # measured, each with log det S = -6 over m = 3 entries (none for the last).
+    nis = jnp.array([3.0, 100.0, 0.0])
+    m = jnp.array([3, 3, 0])
+    logdet = jnp.array([-6.0, -6.0, 0.0])
+    loglik = -0.5 * (nis + logdet + m.astype(float) * jnp.log(2 * jnp.pi))
+    result = SimpleNamespace(loglik=loglik, nis=nis, num_measured=m)
+    assert np.allclose(student_t_nll(result, 1e8), -loglik, atol=1e-6)
+    robust = np.asarray(student_t_nll(result, 5.0))
+    assert robust[2] == 0.0
+    # The outlier costs far less than under the Gaussian (its NIS/2 = 50 becomes ~ 11).
+    assert robust[1] - robust[0] < 0.3 * float(-loglik[1] + loglik[0])
+
+
+def test_smoothing_width_is_odd_and_scales_with_rate():
+    assert smoothing_width(0.036, 250.0) == 9 and smoothing_width(0.036, 1000.0) == 37
+    assert smoothing_width(0.0, 1000.0) == 1
+    with pytest.raises(ValueError, match="positive rate"):
+        smoothing_width(0.036, 0.0)
+
+
+def test_with_unit_c1_keeps_the_shape():
+    tire = vk.BurckhardtParams(c1=0.8, c2=20.0, c3=0.3)
+    unit = tire.with_unit_c1()
+    assert float(unit.c1) == 1.0 and float(unit.c2) == 20.0 and np.isclose(float(unit.c3), 0.375)
+    assert friction_curve_error(unit, tire) < 1e-12
 
 
 def test_early_stopping():
@@ -175,6 +216,23 @@ def test_early_stopping():
     result = fit(params, trainables, lambda p, b: jnp.asarray(1.0) + 0.0 * p["a"], None,
                  steps=50, patience=3, progress=False)  # fmt: skip
     assert result.steps == 4 and "early" in result.message
+
+
+def test_forward_mode_gradient_matches_reverse():
+    params = {"a": jnp.array(2.0), "Q": jnp.diag(jnp.array([0.5, 2.0]))}
+    trainables = (Trainable("a", lambda p: p["a"], "softplus"),
+                  Trainable("Q", lambda p: p["Q"], "diag_exp"))  # fmt: skip
+
+    def loss(p, batch):
+        return jnp.sin(p["a"]) * jnp.sum(jnp.log(jnp.diagonal(p["Q"])) ** 2) + p["Q"][1, 1]
+
+    runs = [fit(params, trainables, loss, None, learning_rate=0.1, steps=5, gradient=mode,
+                progress=False) for mode in ("reverse", "forward")]  # fmt: skip
+    np.testing.assert_allclose(runs[1].history["grad_norm"], runs[0].history["grad_norm"],
+                               rtol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(runs[1].history["loss"], runs[0].history["loss"], rtol=1e-12)
+    with pytest.raises(ValueError, match="gradient must be 'reverse' or 'forward'"):
+        fit(params, trainables, loss, None, gradient="central", progress=False)
 
 
 def test_frozen_trainables_stay_and_share_the_compiled_gradient():
@@ -211,29 +269,30 @@ def test_friction_curve_error_sees_only_the_shape():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=False,
-    reason="known (issue 5): Adam on the NLL from c2 = 20, c3 = 0.3 (c1 frozen at 0.8) drifts "
-    "to c2 ~ 38-40, c3 -> 0.02-0.07 (curve error 0.13 against 0.05): the default ND filter's "
-    "NLL is lower there than at the true curve even with the true c1 (-4.59 vs -4.42 per "
-    "sample), mostly from the samples right after the friction drop at 0.6 s",
-)
 def test_nd_burckhardt_shape_recovered_by_nll(thesis_traj_250):
-    """Demonstration 2 at a small size: from c1=0.8, c2=20, c3=0.3, NLL alone (no truth)."""
+    """Demonstration 2 at a small size: from c1=0.8, c2=20, c3=0.3 (scaled to c1 = 1, as
+    `vke tune` does), the robust NLL alone (no truth) recovers the curve's shape."""
     import equinox as eqx
 
+    from vke_jax.cli.tune import held_out_rmse
+
     traj = thesis_traj_250
-    train = _batch(traj, [0, 1])
+    train, test = _batch(traj, [0, 1]), _batch(traj, [1000, 1001])
     model = vk.default_nd_model()
-    wrong = eqx.tree_at(lambda m: (m.tire.c1, m.tire.c2, m.tire.c3), model, (0.8, 20.0, 0.3))
-    result = fit(wrong, preset_trainables("nd", ["burckhardt"]), make_loss("nll", "nd"), train,
-                 learning_rate=0.1, steps=80, progress=False)  # fmt: skip
+    wrong = eqx.tree_at(lambda m: m.tire, model, vk.BurckhardtParams(0.8, 20.0, 0.3))
+    start = scale_tire_to_unit_c1(wrong)
+    loss = make_loss("nll", "nd", dof=ROBUST_ND_NLL["dof"],
+                     wheel_speed_smoothing=smoothing_width(0.036, 250.0))  # fmt: skip
+    result = fit(start, preset_trainables("nd", ["burckhardt"]), loss, train,
+                 learning_rate=0.1, steps=30, progress=False)  # fmt: skip
     assert result.ok
     tire = result.params.tire
+    assert abs(float(tire.c2) - 26.0) < 0.1 * 26.0
     error = friction_curve_error(tire, vk.BurckhardtParams())  # s in [0, 0.3]
-    error_start = friction_curve_error(wrong.tire, vk.BurckhardtParams())
-    assert error < 0.05 and error < error_start, (error, error_start)
-    assert abs(float(tire.c2) - 26.0) < abs(20.0 - 26.0)
+    assert error < 0.05 < friction_curve_error(wrong.tire, vk.BurckhardtParams()), error
+    tuned, true = held_out_rmse("nd", result.params, test), held_out_rmse("nd", model, test)
+    for q in ("vx", "vy"):
+        assert tuned[q] < 1.2 * true[q], (q, tuned[q], true[q])
 
 
 @pytest.mark.slow
@@ -255,3 +314,12 @@ def test_nd_lambda_noise_tuned_by_nll_follows_the_drop_faster(thesis_traj_250):
 
     tuned, frozen = recovery(result.params), recovery(vk.default_nd_model(q_lambda=0.0))
     assert np.all(np.isfinite(tuned)) and np.all(tuned < np.nan_to_num(frozen, nan=np.inf))
+
+
+def test_auto_gradient_counts_trainable_scalars():
+    from vke_jax.fitting import auto_gradient
+
+    nd = vk.default_nd_model()
+    assert auto_gradient(nd, preset_trainables("nd", ["burckhardt", "lambda-noise"])) == "forward"
+    ls = vk.LinearStochasticModel()
+    assert auto_gradient(ls, preset_trainables("ls", ["q"])) == "reverse"  # 17 scalars

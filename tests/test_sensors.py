@@ -13,6 +13,7 @@ from vke_jax import (
     VehicleParams,
     sample_sensors,
     simulate,
+    smooth_wheel_speeds,
     true_measurements,
 )
 
@@ -92,3 +93,24 @@ def test_vmap_over_keys_equals_loop(traj, key):
 def test_bad_R0(traj, key, R0, match):
     with pytest.raises(ValueError, match=match):
         sample_sensors(traj, key=key, R0=R0)
+
+
+def test_wheel_speed_smoothing_divides_the_noise_variance(traj, key):
+    clean = true_measurements(traj)
+    z = _sample(traj, key, DEFAULT_R0)
+    smoothed = np.asarray(smooth_wheel_speeds(z, 9))
+    z = np.asarray(z)
+    assert np.array_equal(smoothed[:, [0, 3, 4]], z[:, [0, 3, 4]])
+    noise = (smoothed - np.asarray(clean))[100:-100, 1:3]  # away from the repeated edges
+    # 9-sample mean of white noise of variance 0.1 (the signal's own curvature adds ~nothing)
+    assert np.allclose(noise.var(axis=0), 0.1 / 9, rtol=0.15)
+    ramp = np.tile(np.arange(20.0)[:, None], (1, 5))
+    assert np.allclose(np.asarray(smooth_wheel_speeds(ramp, 5))[2:-2], ramp[2:-2])
+    assert np.array_equal(np.asarray(smooth_wheel_speeds(z, 1)), z)
+
+
+@pytest.mark.parametrize("width, match", [(4, "odd positive"), (0, "odd positive"),
+                                          (3001 + 2, "T >= width")])  # fmt: skip
+def test_bad_smoothing_width(traj, key, width, match):
+    with pytest.raises(ValueError, match=match):
+        smooth_wheel_speeds(true_measurements(traj), width)

@@ -43,7 +43,13 @@ from .maneuvers import (  # noqa: E402
     ThesisManeuver,
 )
 from .reproduction import reproduce, summarize  # noqa: E402
-from .sensors import DEFAULT_R0, SENSOR_NAMES, sample_sensors, true_measurements  # noqa: E402
+from .sensors import (  # noqa: E402
+    DEFAULT_R0,
+    SENSOR_NAMES,
+    sample_sensors,
+    smooth_wheel_speeds,
+    true_measurements,
+)
 from .vehicle.params import ROAD_SURFACES, BurckhardtParams, VehicleParams  # noqa: E402
 from .vehicle.plant import (  # noqa: E402
     FORCE_NAMES,
@@ -105,6 +111,7 @@ __all__ = [
     "run_ls",
     "run_nd",
     "sample_sensors",
+    "smooth_wheel_speeds",
     "sample_times",
     "simulate",
     "summarize",

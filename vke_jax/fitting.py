@@ -14,7 +14,10 @@ Losses are pure functions of (parameters, batch) built by `make_loss`:
   quantities of different units weigh alike and the loss is dimensionless.
 - "nll": the negative log-likelihood of the innovations per sample over the window (needs
   no truth: works on logged data; the window leaves out the start, where the P0 = 1e6 prior
-  dominates the likelihood).
+  dominates the likelihood). `dof=` makes it a Student-t likelihood (robust to the few
+  samples no model explains), `wheel_speed_smoothing=` runs the ND filter on averaged wheel
+  speeds (against the bias that input noise gives the likelihood); `ROBUST_ND_NLL` is the
+  setting that recovers the Burckhardt shape.
 - "nees": a consistency loss, (mean normalised error squared / k - 1)^2 over the k reported
   quantities with their filter standard deviations (the diagonal NEES), which pushes the
   filter's covariance to match its actual errors.
@@ -29,6 +32,7 @@ from typing import Literal
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -37,6 +41,7 @@ from ._types import Array, Float
 from .estimators import ESTIMATE_NAMES, run_ls, run_nd, truth_of
 from .filters.ekf import FilterOptions
 from .metrics import window_mask
+from .sensors import smooth_wheel_speeds
 from .vehicle.plant import Trajectory
 
 Transform = Literal["exp", "softplus", "identity", "diag_exp", "cholesky"]
@@ -157,13 +162,22 @@ def float_leaves_as_arrays(tree):
 
 
 @eqx.filter_jit
-def _value_and_grad(theta, params, batch, loss, trainables):
-    # Module level, with `loss` and `trainables` static: fits with the same loss and
-    # trainables (another start, other frozen leaves) reuse one traced, compiled program.
+def _value_and_grad(theta, params, batch, loss, trainables, gradient):
+    # Module level, with `loss`, `trainables` and `gradient` static: fits with the same
+    # ones (another start, other frozen leaves) reuse one traced, compiled program.
     def of_theta(th):
         return loss(apply_unconstrained(params, trainables, th), batch)
 
-    return jax.value_and_grad(of_theta)(theta)
+    if gradient == "reverse":
+        return jax.value_and_grad(of_theta)(theta)
+    flat, unravel = jax.flatten_util.ravel_pytree(theta)
+
+    def of_flat(v):
+        value = of_theta(unravel(v))
+        return value, value
+
+    grad, value = jax.jacfwd(of_flat, has_aux=True)(flat)
+    return value, unravel(grad)
 
 
 class TuningBatch(eqx.Module):
@@ -188,6 +202,8 @@ def make_loss(
     scales: dict[str, float] | None = None,
     window: tuple[float, float] = (0.5, 3.0),
     options: FilterOptions | None = None,
+    dof: float | None = None,
+    wheel_speed_smoothing: int = 1,
 ) -> Callable:
     """A loss `loss(model, batch) -> scalar` that runs the filter over every seed.
 
@@ -198,11 +214,29 @@ def make_loss(
         scales: RMSE scale per quantity (defaults `DEFAULT_SCALES`), in its SI unit.
         window: time window [s] of the losses.
         options: filter options (ND default: its robust start).
+        dof: "nll" only: None for the Gaussian likelihood of the innovations, or the
+            degrees of freedom nu > 0 of a Student-t likelihood with scale matrix S (robust:
+            a few samples the model cannot explain, e.g. just after a friction jump, pull
+            the optimum much less).
+        wheel_speed_smoothing: ND only: an odd width > 1 runs the filter on wheel speeds
+            averaged over that many samples (`sensors.smooth_wheel_speeds`) with the
+            model's wheel-speed noise divided by the width. Against the input-noise bias of
+            the likelihood when tuning the tire curve; the tuned parameters are for raw
+            data (the division happens inside the loss only).
     """
     if kind not in ("rmse", "nll", "nees"):
         raise ValueError(f"loss must be 'rmse', 'nll' or 'nees', got {kind!r}.")
     if filter_kind not in ("ls", "nd"):
         raise ValueError(f"filter must be 'ls' or 'nd', got {filter_kind!r}.")
+    if dof is not None and (kind != "nll" or not np.isfinite(dof) or dof <= 0):
+        raise ValueError(f"dof is for the 'nll' loss and must be finite and > 0, got {dof!r}.")
+    if wheel_speed_smoothing != 1:
+        if filter_kind != "nd":
+            raise ValueError(
+                "wheel_speed_smoothing is for the ND filter (its wheel speeds are "
+                f"inputs); the {filter_kind.upper()} filter measures them."
+            )
+        smooth_wheel_speeds(np.zeros((wheel_speed_smoothing, 5)), wheel_speed_smoothing)
     unknown = [q for q in quantities if q not in ESTIMATE_NAMES]
     if unknown:
         raise ValueError(f"unknown quantities {unknown}; choose from {list(ESTIMATE_NAMES)}.")
@@ -212,11 +246,20 @@ def make_loss(
     runner = run_ls if filter_kind == "ls" else run_nd
 
     def one(model, traj, z, e):
+        if wheel_speed_smoothing != 1:
+            z = smooth_wheel_speeds(z, wheel_speed_smoothing)
+            if model.wheel_speed_noise is not None:
+                model = eqx.tree_at(
+                    lambda m: m.wheel_speed_noise,
+                    model,
+                    model.wheel_speed_noise / wheel_speed_smoothing,
+                )
         run = runner(traj, z, e, model=model, options=options)
         mask = window_mask(traj.ts, window).astype(float)
         if kind == "nll":
             # Over the window: the first samples are dominated by the P0 = 1e6 prior.
-            return -jnp.sum(mask * run.result.loglik) / jnp.sum(mask)
+            nll = -run.result.loglik if dof is None else student_t_nll(run.result, dof)
+            return jnp.sum(mask * nll) / jnp.sum(mask)
         err = (run.estimate - truth_of(traj))[:, idx]
         if kind == "rmse":
             return jnp.sum(mask[:, None] * err**2, axis=0) / jnp.sum(mask)
@@ -233,6 +276,64 @@ def make_loss(
         return (jnp.mean(per_seed) / len(quantities) - 1.0) ** 2
 
     return loss
+
+
+# The NLL settings that recover the Burckhardt shape with the ND filter (measured on the
+# thesis manoeuvre, 250 Hz, 4 seeds, true c1: the Gaussian NLL on raw wheel speeds is lowest
+# near c2 = 38, this one near c2 = 26-28). The averaging width is in seconds: 36 ms is
+# 9 samples at 250 Hz, 37 at 1 kHz.
+ROBUST_ND_NLL = {"dof": 5.0, "wheel_speed_smoothing_s": 0.036}
+
+
+def scale_tire_to_unit_c1(model):
+    """The ND design model with its tire curve scaled to c1 = 1 (`with_unit_c1`).
+
+    The start of a Burckhardt fit: c1 and lambda trade off, so the scale is fixed at c1 = 1
+    and the filter's lambda carries the friction level.
+    """
+    return eqx.tree_at(lambda m: m.tire, model, model.tire.with_unit_c1())
+
+
+def smoothing_width(seconds: float, rate: float) -> int:
+    """The odd number of samples closest to `seconds` at `rate` [Hz] (1 for seconds <= 0)."""
+    if not (np.isfinite(seconds) and np.isfinite(rate) and rate > 0):
+        raise ValueError(f"need a finite time and a positive rate, got {seconds!r}, {rate!r}.")
+    return 2 * int(round(max(seconds, 0.0) * rate / 2.0)) + 1
+
+
+# Up to this many trainable scalars forward mode is the better trade through the ND filter
+# (measured for c2, c3, q_lambda at B = 2, 250 Hz: first call 43 s instead of 138 s, a step
+# 1.19 s instead of 0.82 s).
+FORWARD_MODE_MAX_SCALARS = 4
+
+
+def auto_gradient(params, trainables: Sequence[Trainable]) -> str:
+    """ "forward" for at most `FORWARD_MODE_MAX_SCALARS` trainable scalars, else "reverse"."""
+    theta = initial_unconstrained(params, trainables)
+    size = sum(int(np.size(v)) for v in theta.values())
+    return "forward" if size <= FORWARD_MODE_MAX_SCALARS else "reverse"
+
+
+def student_t_nll(result, dof: float) -> Float[Array, " T"]:
+    """Per-sample negative log-likelihood of the innovations under a Student-t.
+
+    The innovation y_k (m_k measured entries) is taken as multivariate t with `dof` degrees
+    of freedom and scale matrix S_k (the filter's innovation covariance): the Gaussian's
+    log det S_k stays, its quadratic NIS/2 becomes (nu + m)/2 log(1 + NIS/nu), which grows
+    only logarithmically for outliers. Tends to the Gaussian NLL as nu -> inf.
+
+    Args:
+        result: a `FilterResult` (uses loglik, nis, num_measured).
+        dof: degrees of freedom nu > 0.
+
+    Returns:
+        (T,) NLL per sample [nats]; 0 where nothing was measured.
+    """
+    m = result.num_measured.astype(result.nis.dtype)
+    logdet = -2.0 * result.loglik - result.nis - m * jnp.log(2.0 * jnp.pi)
+    norm = (jax.scipy.special.gammaln((dof + m) / 2) - jax.scipy.special.gammaln(dof / 2)
+            - 0.5 * m * jnp.log(dof * jnp.pi))  # fmt: skip
+    return 0.5 * logdet + 0.5 * (dof + m) * jnp.log1p(result.nis / dof) - norm
 
 
 class FitResult(eqx.Module):
@@ -267,6 +368,7 @@ def fit(
     patience: int | None = None,
     min_delta: float = 0.0,
     frozen: Sequence[str] = (),
+    gradient: str = "reverse",
     progress: bool = True,
 ) -> FitResult:
     """Minimise `loss(params, batch)` over the trainable leaves by gradient descent.
@@ -282,6 +384,10 @@ def fit(
         patience: stop when the loss has not improved by `min_delta` for this many steps.
         frozen: names of trainables held at their start (their updates are zeroed): e.g.
             fits of different leaves with one trainables list share one compiled program.
+        gradient: "reverse" (one backward pass through the checkpointed scan, for many
+            trainable scalars) or "forward" (one forward-mode pass per trainable scalar,
+            frozen ones included: for a few, e.g. c2, c3 and q_lambda of the ND filter, a
+            step takes ~45% longer but the program compiles ~3x faster, with no tape).
         progress: show a tqdm progress bar with the current loss.
 
     Returns:
@@ -308,6 +414,8 @@ def fit(
         raise ValueError(f"frozen names {unknown} are not trainables; these are: {names}.")
     if set(frozen) == set(names):
         raise ValueError("every trainable is frozen: nothing to tune.")
+    if gradient not in ("reverse", "forward"):
+        raise ValueError(f"gradient must be 'reverse' or 'forward', got {gradient!r}.")
     optimizer = optax.adam(learning_rate) if optimizer is None else optimizer
     if frozen:
         labels = {n: "frozen" if n in frozen else "tuned" for n in names}
@@ -319,7 +427,7 @@ def fit(
     theta = initial_unconstrained(params, trainables)
 
     def value_and_grad(theta, params, batch):
-        return _value_and_grad(theta, params, batch, loss, trainables)
+        return _value_and_grad(theta, params, batch, loss, trainables, gradient)
 
     # optax mixes int32 step counts with floats; allow that even when the caller runs JAX
     # with strict dtype promotion.
@@ -397,9 +505,13 @@ def preset_trainables(filter_kind: str, targets: Sequence[str]) -> list[Trainabl
     - "burckhardt" (ND only): c2 and c3 of the filter's tire model. c1 is frozen: c1 and
       the estimated lambda only appear as their product (which sets the friction peak), so
       the identifiable quantities are the shape, c2 and c3/c1, which the report gives.
-      (Exact in the force model. The default ND filter's NLL is not lowest at the true
-      shape, though: with the thesis manoeuvre it prefers a stiffer, flatter curve, c2 ~ 38,
-      mostly because of the samples right after the friction drop.)
+      `vke tune` first rescales the start to c1 = 1 (`BurckhardtParams.with_unit_c1`):
+      the filter's lambda prior, bounds and random walk are set for lambda ~ 1 on the
+      nominal road, and the true shape with c1 = 0.8 gives a 66% larger vx error than
+      with c1 = 1 (the trade-off is exact in the force model, not in the filter). Tune it
+      with the robust NLL (`ROBUST_ND_NLL`): the plain Gaussian NLL of this filter is
+      lowest at a stiffer, flatter curve (c2 ~ 38), pulled by the wheel-speed noise in
+      the inputs and by the samples right after the friction drop.
     - "lambda-noise" (ND only): the random-walk intensity Q[7, 7] of lambda.
     """
     out = []

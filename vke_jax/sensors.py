@@ -61,3 +61,39 @@ def sample_sensors(
     chol = cholesky_unrolled(R0)
     noise = jax.random.normal(key, clean.shape, dtype=clean.dtype) @ chol.T
     return clean + noise
+
+
+def smooth_wheel_speeds(z: Float[ArrayLike, "... T 5"], width: int) -> Float[Array, "... T 5"]:
+    """The sensor record with its wheel speeds (columns 1, 2) as centred moving averages.
+
+    The ND filter takes the measured wheel speeds as inputs: their noise enters the slip and
+    so the tire forces, and a likelihood over such errors in the inputs prefers a flatter
+    friction curve than the true one (less sensitivity to the noise). Averaging over `width`
+    samples divides the white noise's variance by `width`; it is zero-phase (non-causal), so
+    it suits offline work on a whole record (tuning), not a running filter. Edge samples
+    repeat the first/last value.
+
+    Args:
+        z: (..., T, 5) records [r, omega_f, omega_r, ax, ay].
+        width: odd number of samples averaged (1 leaves z as it is).
+
+    Returns:
+        (..., T, 5): z with columns 1 and 2 smoothed.
+    """
+    if not isinstance(width, int) or width < 1 or width % 2 == 0:
+        raise ValueError(f"width must be an odd positive number of samples, got {width!r}.")
+    z = jnp.asarray(z, float)
+    if z.ndim < 2 or z.shape[-1] != 5 or z.shape[-2] < width:
+        raise ValueError(f"z must be (..., T, 5) with T >= width={width}, got {z.shape}.")
+    if width == 1:
+        return z
+    pad = width // 2
+    w = z[..., 1:3]
+    padded = jnp.concatenate(
+        [jnp.repeat(w[..., :1, :], pad, axis=-2), w, jnp.repeat(w[..., -1:, :], pad, axis=-2)],
+        axis=-2,
+    )
+    csum = jnp.cumsum(padded, axis=-2)
+    csum = jnp.concatenate([jnp.zeros_like(csum[..., :1, :]), csum], axis=-2)
+    mean = (csum[..., width:, :] - csum[..., :-width, :]) / width
+    return z.at[..., 1:3].set(mean)

@@ -5,6 +5,7 @@ import functools
 import os
 import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,12 +14,16 @@ from ..estimators import ESTIMATE_NAMES, default_nd_model, run_ls, run_nd, truth
 from ..filters.linear_stochastic import LinearStochasticModel
 from ..fitting import (
     DEFAULT_SCALES,
+    ROBUST_ND_NLL,
     TUNE_TARGETS,
     TuningBatch,
+    auto_gradient,
     fit,
     float_leaves_as_arrays,
     make_loss,
     preset_trainables,
+    scale_tire_to_unit_c1,
+    smoothing_width,
 )
 from ..io import ensure_writable_dir, save_filter_params, write_json
 from ..maneuvers import ThesisManeuver
@@ -50,6 +55,15 @@ def add_parser(subparsers) -> None:
                    help="rmse loss: the error per quantity that counts as one unit, in its SI "
                    "unit, e.g. vx=0.02,vy=0.02 (defaults: 0.1 m/s, 0.01 rad/s, 100 N); a "
                    "smaller scale weighs that quantity more")  # fmt: skip
+    p.add_argument("--nll-dof", type=_dof, default=None,
+                   help="nll loss: degrees of freedom of a Student-t innovation likelihood, "
+                   "or 'gaussian' (default: 5 for the ND filter, gaussian for LS)")  # fmt: skip
+    p.add_argument("--smooth-wheel-speeds", type=_seconds, default=None, metavar="SECONDS",
+                   help="ND nll loss: run the filter on wheel speeds averaged over this "
+                   "window, against the input-noise bias (default 0.036 s; 0: raw)")  # fmt: skip
+    p.add_argument("--gradient", choices=("auto", "reverse", "forward"), default="auto",
+                   help="differentiation mode (auto: forward for at most 4 tuned scalars, "
+                   "e.g. burckhardt or lambda-noise; reverse for q, r)")  # fmt: skip
     p.add_argument("--train-seeds", type=int, default=4)
     p.add_argument("--test-seeds", type=int, default=4)
     p.add_argument("--steps", type=int, default=60)
@@ -89,6 +103,51 @@ def _key_values(text: str, flag: str, allowed) -> dict[str, float]:
     return out
 
 
+def _dof(text: str) -> float | None:
+    # inf, the Gaussian limit, stands for "gaussian"; None is the default.
+    if text.strip().lower() == "gaussian":
+        return np.inf
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--nll-dof needs a number or 'gaussian', got {text!r}"
+        ) from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"--nll-dof must be > 0, got {value:g}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"needs a time in seconds, got {text!r}") from None
+    if not (np.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"needs a time >= 0 s, got {value:g}")
+    return value
+
+
+def nll_settings(filter_kind: str, loss: str, dof, smoothing_s, rate: float) -> dict:
+    """The NLL options of `vke tune` after defaults: {"dof", "wheel_speed_smoothing_s",
+    "wheel_speed_smoothing"} (the last in samples), all None unless the loss is "nll"."""
+    if loss != "nll":
+        if dof is not None or smoothing_s is not None:
+            raise ValueError("--nll-dof and --smooth-wheel-speeds apply to --loss nll only.")
+        return {"dof": None, "wheel_speed_smoothing_s": None, "wheel_speed_smoothing": None}
+    if filter_kind == "ls":
+        if smoothing_s:
+            raise ValueError("--smooth-wheel-speeds is for the ND filter, whose wheel speeds "
+                             "are inputs; the LS filter measures them.")  # fmt: skip
+        smoothing_s = 0.0
+    robust = ROBUST_ND_NLL if filter_kind == "nd" else {"dof": None}
+    dof = robust["dof"] if dof is None else (None if np.isinf(dof) else dof)
+    if smoothing_s is None:
+        smoothing_s = robust["wheel_speed_smoothing_s"]
+    width = smoothing_width(smoothing_s, rate)
+    return {"dof": dof, "wheel_speed_smoothing_s": smoothing_s, "wheel_speed_smoothing": width}
+
+
 def _init(text: str) -> dict[str, float]:
     return _key_values(text, "--init", INIT_KEYS)
 
@@ -103,7 +162,6 @@ def _scales(text: str) -> dict[str, float]:
 
 def initial_model(filter_kind: str, targets, init: dict[str, float]):
     """The design model tuning starts from: defaults, then the `--init` values."""
-    import equinox as eqx
 
     if filter_kind == "ls":
         model = LinearStochasticModel()
@@ -127,6 +185,14 @@ def initial_model(filter_kind: str, targets, init: dict[str, float]):
         Q = model.Q + jnp.diag(jnp.where(jnp.diagonal(model.Q) > 0, 0.0, 1e-8))
         model = eqx.tree_at(lambda m: m.Q, model, Q)
     return model
+
+
+def _tire_dict(tire) -> dict[str, float]:
+    return {k: float(getattr(tire, k)) for k in ("c1", "c2", "c3")}
+
+
+def _tire_text(tire) -> str:
+    return "(" + ", ".join(f"{v:.4g}" for v in _tire_dict(tire).values()) + ")"
 
 
 def tuning_batches(n_train, n_test, e, rate, duration):
@@ -227,17 +293,27 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--steps must be >= 1, got {args.steps}.")
     out = ensure_writable_dir(args.out)
     trainables = preset_trainables(args.filter, args.tune)
-    model0 = initial_model(args.filter, args.tune, args.init)
+    nll = nll_settings(args.filter, args.loss, args.nll_dof, args.smooth_wheel_speeds, args.rate)
+    given = initial_model(args.filter, args.tune, args.init)
+    model0 = given
+    if "burckhardt" in args.tune:
+        # c1 and lambda trade off: fix the scale at c1 = 1 and let lambda carry the level.
+        model0 = scale_tire_to_unit_c1(given)
+        print(f"start tire (c1, c2, c3) = {_tire_text(given.tire)} scaled to c1 = 1: "
+              f"{_tire_text(model0.tire)}")  # fmt: skip
     start = time.perf_counter()
     print(f"simulating; {args.train_seeds} training and {args.test_seeds} held-out seeds")
     _, train, test = tuning_batches(args.train_seeds, args.test_seeds, args.e, args.rate,
                                     args.duration)  # fmt: skip
-    loss = make_loss(args.loss, args.filter, scales=args.scales)
+    loss = make_loss(args.loss, args.filter, scales=args.scales, dof=nll["dof"],
+                     wheel_speed_smoothing=nll["wheel_speed_smoothing"] or 1)  # fmt: skip
     loss_jit = jax.jit(loss)
     before = {"train": float(loss_jit(model0, train)), "test": float(loss_jit(model0, test))}
-    print(f"tuning {', '.join(t.name for t in trainables)} by the {args.loss} loss")
+    gradient = auto_gradient(model0, trainables) if args.gradient == "auto" else args.gradient
+    print(f"tuning {', '.join(t.name for t in trainables)} by the {args.loss} loss "
+          f"({gradient}-mode gradient)")  # fmt: skip
     result = fit(model0, trainables, loss, train, learning_rate=args.lr, steps=args.steps,
-                 progress=not args.no_progress)  # fmt: skip
+                 gradient=gradient, progress=not args.no_progress)  # fmt: skip
     save_filter_params(os.path.join(out, "params.json"), args.filter, result.params)
     after = {"train": result.final_loss, "test": float(loss_jit(result.params, test))}
     report = {
@@ -246,16 +322,25 @@ def run(args: argparse.Namespace) -> int:
         "tune": list(args.tune),
         "train": {"before": before["train"], "after": after["train"]},
         "test": {"before": before["test"], "after": after["test"]},
-        "rmse_test_before": held_out_rmse(args.filter, model0, test),
+        "rmse_test_before": held_out_rmse(args.filter, given, test),
         "rmse_test_after": held_out_rmse(args.filter, result.params, test),
         "steps": result.steps,
         "scales": {**DEFAULT_SCALES, **args.scales} if args.loss == "rmse" else None,
+        "nll": nll if args.loss == "nll" else None,
+        "gradient": gradient,
         "message": result.message,
         "wall_s": time.perf_counter() - start,
         "tuned": {t.name: np.asarray(t.get(result.params)) for t in trainables},
     }
     if args.filter == "nd":
         tire = result.params.tire
+        if "burckhardt" in args.tune:
+            report["start_tire"] = {"given": _tire_dict(given.tire),
+                                    "scaled_to_unit_c1": _tire_dict(model0.tire)}  # fmt: skip
+            report["rmse_test_start_unit_c1"] = held_out_rmse(args.filter, model0, test)
+            # The bar of issue 5's demonstration 2: the same filter with the plant's tire.
+            true_tire = eqx.tree_at(lambda m: m.tire, given, BurckhardtParams())
+            report["rmse_test_true_tire"] = held_out_rmse(args.filter, true_tire, test)
         report["identifiable"] = {
             "c2": float(tire.c2),
             "c3_over_c1": float(tire.c3 / tire.c1),

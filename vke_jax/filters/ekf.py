@@ -433,51 +433,50 @@ def run_filter(
     dts = jnp.concatenate([jnp.zeros((1,), ts.dtype), jnp.diff(ts)])
     u_prev = jnp.concatenate([us[:1], us[:-1]], axis=0)
 
-    def make_step(splits):
-        def step(carry: _Carry, inp):
-            index, dt, u_hold, u, z = inp
-            # At the first sample dt = 0 and the prediction is the identity.
-            x_pred, P_pred = predict(model, carry.x, carry.P, u_hold, dt, substeps=options.substeps)
-            x_post, P_post, info = update(
+    head = min(options.split_samples, T) if options.splits > 1 else 0
+
+    def step(carry: _Carry, inp):
+        index, dt, u_hold, u, z = inp
+        # At the first sample dt = 0 and the prediction is the identity.
+        x_pred, P_pred = predict(model, carry.x, carry.P, u_hold, dt, substeps=options.substeps)
+
+        def assimilate(splits):
+            return update(
                 model, x_pred, P_pred, z, u, iterations=options.iterations, splits=splits,
                 split_ratio=options.split_ratio, bounds=bounds,
             )  # fmt: skip
-            healthy = (
-                jnp.all(jnp.isfinite(x_post))
-                & jnp.all(jnp.isfinite(P_post))
-                & jnp.all(jnp.diagonal(P_post) > 0)
-                & model.is_plausible(x_post)
-            )
-            newly = ~carry.diverged & ~healthy
-            diverged = carry.diverged | ~healthy
-            x_out = jnp.where(diverged, carry.x, x_post)
-            P_out = jnp.where(diverged, carry.P, P_post)
-            y = model.outputs(x_out, u)
-            J = jax.jacfwd(model.outputs)(x_out, u)
-            y_var = jnp.einsum("kn,nm,km->k", J, P_out, J)
-            emitted = (x_out, jnp.diagonal(P_out), P_out if options.full_covariance else None,
-                       y, jnp.sqrt(jnp.maximum(y_var, 0.0)), info)  # fmt: skip
-            new_index = jnp.where(newly, index, carry.diverged_index)
-            return _Carry(x_out, P_out, diverged, new_index), emitted
 
-        return jax.checkpoint(step) if options.checkpoint else step
+        if head == 0:
+            x_post, P_post, info = assimilate(1)
+        else:
+            # One scan with a branch, not a scan per phase: the prediction, health check
+            # and outputs are then traced and compiled once (a smaller, faster-compiling
+            # program, in particular its derivatives).
+            x_post, P_post, info = jax.lax.cond(
+                index < head, lambda: assimilate(options.splits), lambda: assimilate(1)
+            )
+        healthy = (
+            jnp.all(jnp.isfinite(x_post))
+            & jnp.all(jnp.isfinite(P_post))
+            & jnp.all(jnp.diagonal(P_post) > 0)
+            & model.is_plausible(x_post)
+        )
+        newly = ~carry.diverged & ~healthy
+        diverged = carry.diverged | ~healthy
+        x_out = jnp.where(diverged, carry.x, x_post)
+        P_out = jnp.where(diverged, carry.P, P_post)
+        y = model.outputs(x_out, u)
+        J = jax.jacfwd(model.outputs)(x_out, u)
+        y_var = jnp.einsum("kn,nm,km->k", J, P_out, J)
+        emitted = (x_out, jnp.diagonal(P_out), P_out if options.full_covariance else None,
+                   y, jnp.sqrt(jnp.maximum(y_var, 0.0)), info)  # fmt: skip
+        new_index = jnp.where(newly, index, carry.diverged_index)
+        return _Carry(x_out, P_out, diverged, new_index), emitted
 
     carry = _Carry(x0, P0, jnp.array(False), jnp.array(T, dtype=jnp.int32))
     sequence = (jnp.arange(T, dtype=jnp.int32), dts, u_prev, us, zs)
-    head = min(options.split_samples, T) if options.splits > 1 else 0
-    pieces = []
-    if head:
-        carry, emitted = jax.lax.scan(
-            make_step(options.splits), carry, jax.tree.map(lambda a: a[:head], sequence)
-        )
-        pieces.append(emitted)
-    if head < T:
-        carry, emitted = jax.lax.scan(
-            make_step(1), carry, jax.tree.map(lambda a: a[head:], sequence)
-        )
-        pieces.append(emitted)
-    x, P_diag, P_full, y, y_std, info = jax.tree.map(
-        lambda *parts: jnp.concatenate(parts, axis=0), *pieces
+    carry, (x, P_diag, P_full, y, y_std, info) = jax.lax.scan(
+        jax.checkpoint(step) if options.checkpoint else step, carry, sequence
     )
     return FilterResult(
         ts=ts,

@@ -8,6 +8,7 @@ or `dataclasses.replace`, never by mutation.
 from typing import Literal
 
 import equinox as eqx
+import jax.numpy as jnp
 
 from .._checks import check_positive
 from .._types import ScalarLike
@@ -113,6 +114,16 @@ class BurckhardtParams(eqx.Module):
         check_positive("BurckhardtParams.c2", self.c2)
         if self.zero_slip not in ("exact", "threshold"):
             raise ValueError(f"zero_slip must be 'exact' or 'threshold', got {self.zero_slip!r}.")
+
+    def with_unit_c1(self) -> "BurckhardtParams":
+        """The same curve shape scaled to c1 = 1: (1, c2, c3 / c1).
+
+        mu scales by 1/c1. In the ND filter c1 and the friction scale lambda appear only
+        as their product, so this is the convention that lets lambda carry the level.
+        """
+        return eqx.tree_at(lambda t: (t.c1, t.c3), self,
+                           (jnp.ones_like(jnp.asarray(self.c1, float)),
+                            jnp.asarray(self.c3, float) / self.c1))  # fmt: skip
 
 
 # Burckhardt, M. (1993), "Fahrwerktechnik: Radschlupf-Regelsysteme", Vogel, Würzburg, as
