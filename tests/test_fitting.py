@@ -314,12 +314,3 @@ def test_nd_lambda_noise_tuned_by_nll_follows_the_drop_faster(thesis_traj_250):
 
     tuned, frozen = recovery(result.params), recovery(vk.default_nd_model(q_lambda=0.0))
     assert np.all(np.isfinite(tuned)) and np.all(tuned < np.nan_to_num(frozen, nan=np.inf))
-
-
-def test_auto_gradient_counts_trainable_scalars():
-    from vke_jax.fitting import auto_gradient
-
-    nd = vk.default_nd_model()
-    assert auto_gradient(nd, preset_trainables("nd", ["burckhardt", "lambda-noise"])) == "forward"
-    ls = vk.LinearStochasticModel()
-    assert auto_gradient(ls, preset_trainables("ls", ["q"])) == "reverse"  # 17 scalars

@@ -301,19 +301,6 @@ def smoothing_width(seconds: float, rate: float) -> int:
     return 2 * int(round(max(seconds, 0.0) * rate / 2.0)) + 1
 
 
-# Up to this many trainable scalars forward mode is the better trade through the ND filter
-# (measured for c2, c3, q_lambda at B = 2, 250 Hz: first call 43 s instead of 138 s, a step
-# 1.19 s instead of 0.82 s).
-FORWARD_MODE_MAX_SCALARS = 4
-
-
-def auto_gradient(params, trainables: Sequence[Trainable]) -> str:
-    """ "forward" for at most `FORWARD_MODE_MAX_SCALARS` trainable scalars, else "reverse"."""
-    theta = initial_unconstrained(params, trainables)
-    size = sum(int(np.size(v)) for v in theta.values())
-    return "forward" if size <= FORWARD_MODE_MAX_SCALARS else "reverse"
-
-
 def student_t_nll(result, dof: float) -> Float[Array, " T"]:
     """Per-sample negative log-likelihood of the innovations under a Student-t.
 
@@ -386,8 +373,9 @@ def fit(
             fits of different leaves with one trainables list share one compiled program.
         gradient: "reverse" (one backward pass through the checkpointed scan, for many
             trainable scalars) or "forward" (one forward-mode pass per trainable scalar,
-            frozen ones included: for a few, e.g. c2, c3 and q_lambda of the ND filter, a
-            step takes ~45% longer but the program compiles ~3x faster, with no tape).
+            frozen ones included). For a few scalars, e.g. c2, c3 and q_lambda of the ND
+            filter, the program compiles ~2.5-3x faster, but a step takes 1.5x (2 seeds,
+            250 Hz) to 4x (64 seeds, 1 kHz) longer: for short, compile-bound fits.
         progress: show a tqdm progress bar with the current loss.
 
     Returns:

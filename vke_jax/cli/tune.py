@@ -17,7 +17,6 @@ from ..fitting import (
     ROBUST_ND_NLL,
     TUNE_TARGETS,
     TuningBatch,
-    auto_gradient,
     fit,
     float_leaves_as_arrays,
     make_loss,
@@ -61,9 +60,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--smooth-wheel-speeds", type=_seconds, default=None, metavar="SECONDS",
                    help="ND nll loss: run the filter on wheel speeds averaged over this "
                    "window, against the input-noise bias (default 0.036 s; 0: raw)")  # fmt: skip
-    p.add_argument("--gradient", choices=("auto", "reverse", "forward"), default="auto",
-                   help="differentiation mode (auto: forward for at most 4 tuned scalars, "
-                   "e.g. burckhardt or lambda-noise; reverse for q, r)")  # fmt: skip
+    p.add_argument("--gradient", choices=("reverse", "forward"), default="reverse",
+                   help="differentiation mode (reverse; forward compiles faster for a few "
+                   "tuned scalars, e.g. burckhardt, but runs each step slower)")  # fmt: skip
     p.add_argument("--train-seeds", type=int, default=4)
     p.add_argument("--test-seeds", type=int, default=4)
     p.add_argument("--steps", type=int, default=60)
@@ -309,7 +308,7 @@ def run(args: argparse.Namespace) -> int:
                      wheel_speed_smoothing=nll["wheel_speed_smoothing"] or 1)  # fmt: skip
     loss_jit = jax.jit(loss)
     before = {"train": float(loss_jit(model0, train)), "test": float(loss_jit(model0, test))}
-    gradient = auto_gradient(model0, trainables) if args.gradient == "auto" else args.gradient
+    gradient = args.gradient
     print(f"tuning {', '.join(t.name for t in trainables)} by the {args.loss} loss "
           f"({gradient}-mode gradient)")  # fmt: skip
     result = fit(model0, trainables, loss, train, learning_rate=args.lr, steps=args.steps,
