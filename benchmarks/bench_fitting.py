@@ -15,7 +15,6 @@ import dataclasses
 import time
 
 import jax
-import jax.flatten_util
 import jax.numpy as jnp
 
 import vke_jax as vk
@@ -26,6 +25,7 @@ from vke_jax.fitting import (
     initial_unconstrained,
     make_loss,
     preset_trainables,
+    value_and_grad_of,
 )
 
 
@@ -66,19 +66,9 @@ def measure(
     def f(th, batch):
         return loss(apply_unconstrained(model, trainables, th), batch)
 
-    if gradient == "reverse":
-        value_and_grad = jax.value_and_grad(f)
-    else:
-        # What `fit(..., gradient="forward")` runs: one tangent per trainable scalar.
-        flat, unravel = jax.flatten_util.ravel_pytree(theta)
-
-        def value_and_grad(th, batch):
-            def of_flat(v):
-                value = f(unravel(v), batch)
-                return value, value
-
-            grad, value = jax.jacfwd(of_flat, has_aux=True)(flat)
-            return value, grad
+    # What `fit(..., gradient=...)` runs.
+    def value_and_grad(th, batch):
+        return value_and_grad_of(lambda t: f(t, batch), gradient)(th)
 
     fwd = jax.jit(f).lower(theta, batch).compile()
     start = time.perf_counter()

@@ -41,7 +41,7 @@ from ._types import Array, Float
 from .estimators import ESTIMATE_NAMES, run_ls, run_nd, truth_of
 from .filters.ekf import FilterOptions
 from .metrics import window_mask
-from .sensors import smooth_wheel_speeds
+from .sensors import check_smoothing_width, smooth_wheel_speeds
 from .vehicle.plant import Trajectory
 
 Transform = Literal["exp", "softplus", "identity", "diag_exp", "cholesky"]
@@ -161,6 +161,30 @@ def float_leaves_as_arrays(tree):
     return jax.tree.map(lambda a: jnp.asarray(a, float) if isinstance(a, float) else a, tree)
 
 
+def value_and_grad_of(f: Callable, gradient: str = "reverse") -> Callable:
+    """theta -> (f(theta), df/dtheta) for a scalar f of a pytree theta.
+
+    Args:
+        f: theta -> scalar.
+        gradient: "reverse" (`jax.value_and_grad`) or "forward" (`jax.jacfwd`, one
+            tangent per scalar of theta; the gradient has theta's structure either way).
+    """
+    if gradient == "reverse":
+        return jax.value_and_grad(f)
+
+    def forward(theta):
+        flat, unravel = jax.flatten_util.ravel_pytree(theta)
+
+        def of_flat(v):
+            value = f(unravel(v))
+            return value, value
+
+        grad, value = jax.jacfwd(of_flat, has_aux=True)(flat)
+        return value, unravel(grad)
+
+    return forward
+
+
 @eqx.filter_jit
 def _value_and_grad(theta, params, batch, loss, trainables, gradient):
     # Module level, with `loss`, `trainables` and `gradient` static: fits with the same
@@ -168,16 +192,7 @@ def _value_and_grad(theta, params, batch, loss, trainables, gradient):
     def of_theta(th):
         return loss(apply_unconstrained(params, trainables, th), batch)
 
-    if gradient == "reverse":
-        return jax.value_and_grad(of_theta)(theta)
-    flat, unravel = jax.flatten_util.ravel_pytree(theta)
-
-    def of_flat(v):
-        value = of_theta(unravel(v))
-        return value, value
-
-    grad, value = jax.jacfwd(of_flat, has_aux=True)(flat)
-    return value, unravel(grad)
+    return value_and_grad_of(of_theta, gradient)(theta)
 
 
 class TuningBatch(eqx.Module):
@@ -236,7 +251,7 @@ def make_loss(
                 "wheel_speed_smoothing is for the ND filter (its wheel speeds are "
                 f"inputs); the {filter_kind.upper()} filter measures them."
             )
-        smooth_wheel_speeds(np.zeros((wheel_speed_smoothing, 5)), wheel_speed_smoothing)
+        check_smoothing_width(wheel_speed_smoothing)
     unknown = [q for q in quantities if q not in ESTIMATE_NAMES]
     if unknown:
         raise ValueError(f"unknown quantities {unknown}; choose from {list(ESTIMATE_NAMES)}.")

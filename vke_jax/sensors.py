@@ -63,6 +63,12 @@ def sample_sensors(
     return clean + noise
 
 
+def check_smoothing_width(width: int) -> None:
+    """Raise ValueError unless `width` is an odd positive int (samples averaged)."""
+    if not isinstance(width, int) or width < 1 or width % 2 == 0:
+        raise ValueError(f"width must be an odd positive number of samples, got {width!r}.")
+
+
 def smooth_wheel_speeds(z: Float[ArrayLike, "... T 5"], width: int) -> Float[Array, "... T 5"]:
     """The sensor record with its wheel speeds (columns 1, 2) as centred moving averages.
 
@@ -80,8 +86,7 @@ def smooth_wheel_speeds(z: Float[ArrayLike, "... T 5"], width: int) -> Float[Arr
     Returns:
         (..., T, 5): z with columns 1 and 2 smoothed.
     """
-    if not isinstance(width, int) or width < 1 or width % 2 == 0:
-        raise ValueError(f"width must be an odd positive number of samples, got {width!r}.")
+    check_smoothing_width(width)
     z = jnp.asarray(z, float)
     if z.ndim < 2 or z.shape[-1] != 5 or z.shape[-2] < width:
         raise ValueError(f"z must be (..., T, 5) with T >= width={width}, got {z.shape}.")

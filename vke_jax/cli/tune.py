@@ -102,7 +102,7 @@ def _key_values(text: str, flag: str, allowed) -> dict[str, float]:
     return out
 
 
-def _dof(text: str) -> float | None:
+def _dof(text: str) -> float:
     # inf, the Gaussian limit, stands for "gaussian"; None is the default.
     if text.strip().lower() == "gaussian":
         return np.inf
@@ -129,11 +129,12 @@ def _seconds(text: str) -> float:
 
 def nll_settings(filter_kind: str, loss: str, dof, smoothing_s, rate: float) -> dict:
     """The NLL options of `vke tune` after defaults: {"dof", "wheel_speed_smoothing_s",
-    "wheel_speed_smoothing"} (the last in samples), all None unless the loss is "nll"."""
+    "wheel_speed_smoothing"} (the last in samples); Gaussian and raw unless the loss is
+    "nll"."""
     if loss != "nll":
         if dof is not None or smoothing_s is not None:
             raise ValueError("--nll-dof and --smooth-wheel-speeds apply to --loss nll only.")
-        return {"dof": None, "wheel_speed_smoothing_s": None, "wheel_speed_smoothing": None}
+        return {"dof": None, "wheel_speed_smoothing_s": 0.0, "wheel_speed_smoothing": 1}
     if filter_kind == "ls":
         if smoothing_s:
             raise ValueError("--smooth-wheel-speeds is for the ND filter, whose wheel speeds "
@@ -305,14 +306,13 @@ def run(args: argparse.Namespace) -> int:
     _, train, test = tuning_batches(args.train_seeds, args.test_seeds, args.e, args.rate,
                                     args.duration)  # fmt: skip
     loss = make_loss(args.loss, args.filter, scales=args.scales, dof=nll["dof"],
-                     wheel_speed_smoothing=nll["wheel_speed_smoothing"] or 1)  # fmt: skip
+                     wheel_speed_smoothing=nll["wheel_speed_smoothing"])  # fmt: skip
     loss_jit = jax.jit(loss)
     before = {"train": float(loss_jit(model0, train)), "test": float(loss_jit(model0, test))}
-    gradient = args.gradient
     print(f"tuning {', '.join(t.name for t in trainables)} by the {args.loss} loss "
-          f"({gradient}-mode gradient)")  # fmt: skip
+          f"({args.gradient}-mode gradient)")  # fmt: skip
     result = fit(model0, trainables, loss, train, learning_rate=args.lr, steps=args.steps,
-                 gradient=gradient, progress=not args.no_progress)  # fmt: skip
+                 gradient=args.gradient, progress=not args.no_progress)  # fmt: skip
     save_filter_params(os.path.join(out, "params.json"), args.filter, result.params)
     after = {"train": result.final_loss, "test": float(loss_jit(result.params, test))}
     report = {
@@ -326,7 +326,7 @@ def run(args: argparse.Namespace) -> int:
         "steps": result.steps,
         "scales": {**DEFAULT_SCALES, **args.scales} if args.loss == "rmse" else None,
         "nll": nll if args.loss == "nll" else None,
-        "gradient": gradient,
+        "gradient": args.gradient,
         "message": result.message,
         "wall_s": time.perf_counter() - start,
         "tuned": {t.name: np.asarray(t.get(result.params)) for t in trainables},
