@@ -16,6 +16,7 @@ from vke_jax.fitting import (
     _inverse,
     apply_unconstrained,
     fit,
+    fit_in_background,
     initial_unconstrained,
     make_loss,
     preset_trainables,
@@ -154,6 +155,28 @@ def test_non_finite_loss_stops_and_keeps_last_good():
     assert "not finite" in result.message
     assert float(result.params["a"]) <= 1.5
     assert np.isfinite(result.final_loss)
+
+
+def test_fit_in_background_gives_the_fit_and_checks_arguments_at_once():
+    params = {"a": jnp.array(1.0)}
+    trainables = [Trainable("a", lambda p: p["a"], "identity")]
+
+    def loss(p, batch):
+        return (p["a"] - 3.0) ** 2
+
+    job = fit_in_background(params, trainables, loss, None, learning_rate=0.3, steps=20)
+    here = fit(params, trainables, loss, None, learning_rate=0.3, steps=20, progress=False)
+    there = job.result(timeout=120)
+    assert there.steps == here.steps == 20
+    np.testing.assert_array_equal(there.history["loss"], here.history["loss"])
+    assert float(there.params["a"]) == float(here.params["a"])
+    # Bad arguments fail in the caller's thread, before any work starts.
+    with pytest.raises(ValueError, match="learning rate must be > 0"):
+        fit_in_background(params, trainables, loss, None, learning_rate=-1.0)
+    with pytest.raises(ValueError, match="every trainable is frozen"):
+        fit_in_background(params, trainables, loss, None, frozen=("a",))
+    with pytest.raises(TypeError, match="stepz"):
+        fit_in_background(params, trainables, loss, None, stepz=3)
 
 
 def test_bad_arguments():

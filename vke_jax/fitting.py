@@ -27,6 +27,8 @@ Gradients flow through the `lax.scan` of the filter, whose step is `jax.checkpoi
 sample instead of every intermediate.
 """
 
+import concurrent.futures
+import inspect
 from collections.abc import Callable, Sequence
 from typing import Literal
 
@@ -358,6 +360,28 @@ class FitResult(eqx.Module):
     ok: bool
 
 
+def _check_fit_arguments(trainables, batch, learning_rate, steps, frozen, gradient) -> None:
+    if not learning_rate > 0:
+        raise ValueError(f"the learning rate must be > 0, got {learning_rate}.")
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}.")
+    if not trainables:
+        raise ValueError("give at least one trainable leaf.")
+    names = [t.name for t in trainables]
+    if len(set(names)) != len(names):
+        raise ValueError(f"trainable names must be unique, got {names}.")
+    z = getattr(batch, "z", None)
+    if z is not None and np.shape(z)[0] == 0:
+        raise ValueError("the training set is empty: give at least one seed.")
+    unknown = [n for n in frozen if n not in names]
+    if unknown:
+        raise ValueError(f"frozen names {unknown} are not trainables; these are: {names}.")
+    if set(frozen) == set(names):
+        raise ValueError("every trainable is frozen: nothing to tune.")
+    if gradient not in ("reverse", "forward"):
+        raise ValueError(f"gradient must be 'reverse' or 'forward', got {gradient!r}.")
+
+
 def fit(
     params,
     trainables: Sequence[Trainable],
@@ -389,8 +413,9 @@ def fit(
         gradient: "reverse" (one backward pass through the checkpointed scan, for many
             trainable scalars) or "forward" (one forward-mode pass per trainable scalar,
             frozen ones included). For a few scalars, e.g. c2, c3 and q_lambda of the ND
-            filter, the program compiles ~2.5-3x faster, but a step takes 1.5x (2 seeds,
-            250 Hz) to 4x (64 seeds, 1 kHz) longer: for short, compile-bound fits.
+            filter, the program compiles ~3x faster and a step costs about the same (2
+            seeds, 200 Hz: 19 s to the first result instead of 54 s, 0.47 s against 0.50 s
+            a step) or a little more (c2, c3 at 64 seeds, 1 kHz: 17.6 s against 15.2 s).
         progress: show a tqdm progress bar with the current loss.
 
     Returns:
@@ -400,25 +425,8 @@ def fit(
         >>> result = fit(model, [Trainable("Q", lambda m: m.Q, "diag_exp")],
         ...              make_loss("rmse", "ls"), batch, steps=50)  # doctest: +SKIP
     """
-    if not learning_rate > 0:
-        raise ValueError(f"the learning rate must be > 0, got {learning_rate}.")
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}.")
-    if not trainables:
-        raise ValueError("give at least one trainable leaf.")
+    _check_fit_arguments(trainables, batch, learning_rate, steps, frozen, gradient)
     names = [t.name for t in trainables]
-    if len(set(names)) != len(names):
-        raise ValueError(f"trainable names must be unique, got {names}.")
-    z = getattr(batch, "z", None)
-    if z is not None and np.shape(z)[0] == 0:
-        raise ValueError("the training set is empty: give at least one seed.")
-    unknown = [n for n in frozen if n not in names]
-    if unknown:
-        raise ValueError(f"frozen names {unknown} are not trainables; these are: {names}.")
-    if set(frozen) == set(names):
-        raise ValueError("every trainable is frozen: nothing to tune.")
-    if gradient not in ("reverse", "forward"):
-        raise ValueError(f"gradient must be 'reverse' or 'forward', got {gradient!r}.")
     optimizer = optax.adam(learning_rate) if optimizer is None else optimizer
     if frozen:
         labels = {n: "frozen" if n in frozen else "tuned" for n in names}
@@ -496,6 +504,44 @@ def fit(
     final = apply_unconstrained(params, trainables, theta)
     hist = {k: np.asarray(v) for k, v in history.items()}
     return FitResult(final, hist, final_loss, accepted, message, ok)
+
+
+def fit_in_background(
+    params,
+    trainables: Sequence[Trainable],
+    loss: Callable,
+    batch,
+    **kwargs,
+) -> concurrent.futures.Future:
+    """Start `fit` in a worker thread and return at once; `.result()` gives its `FitResult`.
+
+    JAX traces in Python but compiles and runs with the GIL released, so on a multi-core
+    machine a fit that is still compiling (tens of seconds for an ND gradient, mostly
+    on one core) overlaps with whatever runs meanwhile, e.g. another fit. The
+    arguments are those of `fit` and are checked here, before the thread starts; the
+    progress bar is off unless asked for.
+
+    Returns:
+        A `concurrent.futures.Future` of the `FitResult` (`.result()` re-raises an error of
+        the fit).
+
+    Example:
+        >>> job = fit_in_background(nd_model, nd_trainables, nll, batch, steps=16)  # doctest: +SKIP
+        >>> ls_result = fit(ls_model, ls_trainables, rmse, batch)  # doctest: +SKIP
+        >>> nd_result = job.result()  # doctest: +SKIP
+    """
+    kwargs.setdefault("progress", False)
+    # Binding also rejects an unknown keyword here rather than in the thread.
+    bound = inspect.signature(fit).bind(params, trainables, loss, batch, **kwargs)
+    bound.apply_defaults()
+    a = bound.arguments
+    _check_fit_arguments(
+        a["trainables"], a["batch"], a["learning_rate"], a["steps"], a["frozen"], a["gradient"]
+    )
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="vke-fit")
+    job = pool.submit(fit, params, trainables, loss, batch, **kwargs)
+    pool.shutdown(wait=False)
+    return job
 
 
 TUNE_TARGETS = ("q", "r", "burckhardt", "lambda-noise")

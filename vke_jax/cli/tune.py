@@ -61,8 +61,9 @@ def add_parser(subparsers) -> None:
                    help="ND nll loss: run the filter on wheel speeds averaged over this "
                    "window, against the input-noise bias (default 0.036 s; 0: raw)")  # fmt: skip
     p.add_argument("--gradient", choices=("reverse", "forward"), default="reverse",
-                   help="differentiation mode (reverse; forward compiles faster for a few "
-                   "tuned scalars, e.g. burckhardt, but runs each step slower)")  # fmt: skip
+                   help="differentiation mode (reverse; forward takes a pass per tuned "
+                   "scalar: for a few, e.g. burckhardt or lambda-noise, it compiles ~3x faster "
+                   "at about the same cost per step)")  # fmt: skip
     p.add_argument("--train-seeds", type=int, default=4)
     p.add_argument("--test-seeds", type=int, default=4)
     p.add_argument("--steps", type=int, default=60)

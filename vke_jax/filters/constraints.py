@@ -20,6 +20,7 @@ fades as the filter converges.
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import log_ndtr
@@ -85,18 +86,34 @@ def truncate(
     Returns:
         (x, P) after truncating each bounded coordinate in turn (unbounded ones are no-ops).
     """
-    static = is_concrete((lo, hi))
-    for i in range(x.shape[0]):
-        if static and not (np.isfinite(lo[i]) or np.isfinite(hi[i])):
-            continue  # unbounded: nothing to trace
+    n = x.shape[0]
+    if is_concrete((lo, hi)):
+        # Unbounded coordinates are no-ops: leave them out of the loop at trace time.
+        bounded = [i for i in range(n) if np.isfinite(lo[i]) or np.isfinite(hi[i])]
+    else:
+        bounded = list(range(n))
+    if not bounded:
+        return x, P
+    index = np.asarray(bounded)
+
+    def one(carry, coordinate):
+        x, P = carry
+        i, lo_i, hi_i = coordinate
         var = P[i, i]
         safe_var = jnp.where(var > 0, var, 1.0)
-        new_mean, new_var = truncated_moments(x[i], safe_var, lo[i], hi[i])
+        new_mean, new_var = truncated_moments(x[i], safe_var, lo_i, hi_i)
         column = P[:, i]
         x_new = x + column * (new_mean - x[i]) / safe_var
         P_new = P - jnp.outer(column, column) * ((1.0 - new_var / safe_var) / safe_var)
         P_new = 0.5 * (P_new + P_new.T)
         ok = (var > 0) & jnp.isfinite(new_mean) & jnp.isfinite(new_var)
-        x = jnp.where(ok, x_new, x)
-        P = jnp.where(ok, P_new, P)
+        return (jnp.where(ok, x_new, x), jnp.where(ok, P_new, P)), None
+
+    # A loop over the coordinates, not an unrolled sequence: XLA fuses unrolled rank-one
+    # updates into one elementwise kernel that recomputes every earlier update for each
+    # entry of P (in forward-mode derivatives of the ND filter ~20x the cost of the filter
+    # itself), and the program holds the truncated moments once instead of once per bound.
+    coordinates = (jnp.asarray(index), jnp.asarray(lo, x.dtype)[index],
+                   jnp.asarray(hi, x.dtype)[index])  # fmt: skip
+    (x, P), _ = jax.lax.scan(one, (x, P), coordinates)
     return x, P

@@ -186,12 +186,36 @@ class _Carry(NamedTuple):
     diverged_index: Array
 
 
-def _rk4(f, x, h):
-    k1 = f(x)
-    k2 = f(x + 0.5 * h * k1)
-    k3 = f(x + 0.5 * h * k2)
-    k4 = f(x + h * k3)
-    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+def _rk4(f, x, h, k1):
+    """One classical RK4 step of x' = f(x) from x, given its first stage k1 = f(x)."""
+
+    # The later stages as a loop, not inlined: the traced program then holds f once instead
+    # of three times (smaller programs that trace and compile faster, derivatives above all).
+    # The sum is accumulated in the order of k1 + 2 k2 + 2 k3 + k4.
+    def stage(carry, coeffs):
+        acc, k = carry
+        node, weight = coeffs
+        k = f(x + node * h * k)
+        return (acc + weight * k, k), None
+
+    coeffs = (jnp.array([0.5, 0.5, 1.0], x.dtype), jnp.array([2.0, 2.0, 1.0], x.dtype))
+    (acc, _), _ = jax.lax.scan(stage, (k1, k1), coeffs)
+    return x + (h / 6.0) * acc
+
+
+def _value_and_jacobian(fn, argnums, *args):
+    """(fn(*args), its Jacobians w.r.t. `argnums`) from one forward-mode pass.
+
+    The value comes out of the same pass as the Jacobian (`has_aux`), so the traced program
+    holds fn once rather than twice.
+    """
+
+    def twice(*a):
+        value = fn(*a)
+        return value, value
+
+    jac, value = jax.jacfwd(twice, argnums=argnums, has_aux=True)(*args)
+    return value, jac
 
 
 def predict(
@@ -219,7 +243,10 @@ def predict(
 
     def one(carry, _):
         x, P = carry
-        A = jax.jacfwd(f)(x)
+        if Sigma_u is None:
+            k1, A = _value_and_jacobian(model.dynamics, 0, x, u)
+        else:
+            k1, (A, B) = _value_and_jacobian(model.dynamics, (0, 1), x, u)
         L = model.noise_input(x, u)
         G = L @ Q @ L.T
         Ah = A * h
@@ -227,12 +254,11 @@ def predict(
         AG = A @ G
         Qd = G * h + 0.5 * h * h * (AG + AG.T)
         if Sigma_u is not None:
-            B = jax.jacfwd(model.dynamics, argnums=1)(x, u)
             # The held input's noise is one draw per sample: over the substeps the terms
             # add up to B Sigma_u B^T dt^2.
             Qd = Qd + (h * dt) * (B @ Sigma_u @ B.T)
         P = symmetrize(Phi @ P @ Phi.T + Qd)
-        return (_rk4(f, x, h), P), None
+        return (_rk4(f, x, h, k1), P), None
 
     if substeps == 1:
         (x, P), _ = one((x, P), None)
@@ -262,6 +288,87 @@ def split_weights(splits: int, ratio: float) -> np.ndarray:
     return beta / beta.sum()
 
 
+class _Prior(NamedTuple):
+    """What every way of assimilating one sample shares: the masked measurement and R, the
+    prior linearisation and what the update reports."""
+
+    z_filled: Array
+    mask: Array
+    measured: Array
+    R_eff: Array
+    y: Array
+    H: Array
+    info: UpdateInfo
+
+
+def _prior_terms(model, x, P, z, u) -> _Prior:
+    present = jnp.isfinite(z)
+    mask = present.astype(x.dtype)
+    pair = mask[:, None] * mask[None, :]
+    R = model.measurement_noise()
+    Sigma_u = model.input_noise()
+    if Sigma_u is None:
+        z_lin, H = _value_and_jacobian(model.measurement, 0, x, u)
+    else:
+        z_lin, (H, D) = _value_and_jacobian(model.measurement, (0, 1), x, u)
+        R = R + D @ Sigma_u @ D.T
+    # A missing row gets a zero H row, a unit, decoupled S entry and a zero innovation: it
+    # then contributes nothing to the gain, the NIS or the log-likelihood.
+    R_eff = R * pair + jnp.diag(1.0 - mask)
+    z_filled = jnp.where(present, z, 0.0)
+    y, H = (z_filled - z_lin) * mask, H * mask[:, None]
+    S, chol, _ = _gain(P, H, R_eff)
+    white = cho_solve_unrolled(chol, y[:, None])[:, 0]
+    nis = y @ white
+    count = jnp.sum(mask)
+    loglik = -0.5 * (nis + logdet_from_cholesky(chol) + count * jnp.log(2.0 * jnp.pi))
+    info = UpdateInfo(y, S, loglik, nis, jnp.sum(present.astype(jnp.int32)))
+    return _Prior(z_filled, mask, jnp.any(present), R_eff, y, H, info)
+
+
+def _gain(P, H, R):
+    S = symmetrize(H @ P @ H.T + R)
+    chol = cholesky_unrolled(S)
+    return S, chol, cho_solve_unrolled(chol, H @ P).T
+
+
+def _assimilate(model, x, P, u, prior: _Prior, *, iterations, splits, split_ratio, bounds):
+    """(x, P) after assimilating the sample described by `prior` (see `update`)."""
+    eye = jnp.eye(x.shape[0], dtype=x.dtype)
+
+    def linearise(x_lin):
+        z_lin, H = _value_and_jacobian(model.measurement, 0, x_lin, u)
+        return (prior.z_filled - z_lin) * prior.mask, H * prior.mask[:, None]
+
+    def sub_update(x, P, R_sub, y, H):
+        x_ref = x
+        for i in range(iterations):
+            if i > 0:
+                y, H = linearise(x)
+            _, _, K = _gain(P, H, R_sub)
+            x = x_ref + K @ (y - H @ (x_ref - x))
+        IKH = eye - K @ H
+        P = symmetrize(IKH @ P @ IKH.T + K @ R_sub @ K.T)
+        if bounds is None:
+            return x, P
+        # Only after a real update: a sample with nothing measured leaves (x, P) as they are,
+        # so the constraint is not applied twice (e.g. at a chunk seam of `logs.estimate`).
+        x_c, P_c = truncate(x, P, *bounds)
+        return jnp.where(prior.measured, x_c, x), jnp.where(prior.measured, P_c, P)
+
+    if splits == 1:
+        return sub_update(x, P, prior.R_eff, prior.y, prior.H)
+
+    # A scan, not an unrolled loop: the compiled program stays the size of one update.
+    def body(carry, beta):
+        x, P = carry
+        return sub_update(x, P, prior.R_eff / beta, *linearise(x)), None
+
+    weights = jnp.asarray(split_weights(splits, split_ratio), dtype=x.dtype)
+    (x, P), _ = jax.lax.scan(body, (x, P), weights)
+    return x, P
+
+
 def update(
     model: AbstractDesignModel,
     x: Float[Array, " n"],
@@ -289,68 +396,12 @@ def update(
         (x_post, P_post, UpdateInfo). The innovation, S, log-likelihood and NIS are those
         of the prior linearisation (the filter's predictive distribution of z).
     """
-    n = x.shape[0]
-    eye = jnp.eye(n, dtype=x.dtype)
-    present = jnp.isfinite(z)
-    mask = present.astype(x.dtype)
-    pair = mask[:, None] * mask[None, :]
-    R = model.measurement_noise()
-    # A missing row gets a zero H row, a unit, decoupled S entry and a zero innovation: it
-    # then contributes nothing to the gain, the NIS or the log-likelihood.
-    Sigma_u = model.input_noise()
-    if Sigma_u is not None:
-        D = jax.jacfwd(model.measurement, argnums=1)(x, u)
-        R = R + D @ Sigma_u @ D.T
-    R_eff = R * pair + jnp.diag(1.0 - mask)
-    z_filled = jnp.where(present, z, 0.0)
-
-    def linearise(x_lin):
-        z_lin, H = model.measurement(x_lin, u), jax.jacfwd(model.measurement)(x_lin, u)
-        return (z_filled - z_lin) * mask, H * mask[:, None]
-
-    def gain(P, H, R_sub):
-        S = symmetrize(H @ P @ H.T + R_sub)
-        chol = cholesky_unrolled(S)
-        return S, chol, cho_solve_unrolled(chol, H @ P).T
-
-    y_prior, H_prior = linearise(x)
-    S0, chol0, _ = gain(P, H_prior, R_eff)
-
-    def sub_update(x, P, R_sub, y, H):
-        x_ref = x
-        for i in range(iterations):
-            if i > 0:
-                y, H = linearise(x)
-            _, _, K = gain(P, H, R_sub)
-            x = x_ref + K @ (y - H @ (x_ref - x))
-        IKH = eye - K @ H
-        P = symmetrize(IKH @ P @ IKH.T + K @ R_sub @ K.T)
-        if bounds is None:
-            return x, P
-        # Only after a real update: a sample with nothing measured leaves (x, P) as they are,
-        # so the constraint is not applied twice (e.g. at a chunk seam of `logs.estimate`).
-        x_c, P_c = truncate(x, P, *bounds)
-        measured = jnp.any(present)
-        return jnp.where(measured, x_c, x), jnp.where(measured, P_c, P)
-
-    if splits == 1:
-        x, P = sub_update(x, P, R_eff, y_prior, H_prior)
-    else:
-        # A scan, not an unrolled loop: the compiled program stays the size of one update.
-        def body(carry, beta):
-            x, P = carry
-            return sub_update(x, P, R_eff / beta, *linearise(x)), None
-
-        weights = jnp.asarray(split_weights(splits, split_ratio), dtype=x.dtype)
-        (x, P), _ = jax.lax.scan(body, (x, P), weights)
-
-    y0 = y_prior
-    white = cho_solve_unrolled(chol0, y0[:, None])[:, 0]
-    nis = y0 @ white
-    count = jnp.sum(mask)
-    loglik = -0.5 * (nis + logdet_from_cholesky(chol0) + count * jnp.log(2.0 * jnp.pi))
-    info = UpdateInfo(y0, S0, loglik, nis, jnp.sum(present.astype(jnp.int32)))
-    return x, P, info
+    prior = _prior_terms(model, x, P, z, u)
+    x, P = _assimilate(
+        model, x, P, u, prior, iterations=iterations, splits=splits, split_ratio=split_ratio,
+        bounds=bounds,
+    )  # fmt: skip
+    return x, P, prior.info
 
 
 def _check_run_inputs(model, x0, P0, ts, us, zs) -> None:
@@ -440,19 +491,22 @@ def run_filter(
         # At the first sample dt = 0 and the prediction is the identity.
         x_pred, P_pred = predict(model, carry.x, carry.P, u_hold, dt, substeps=options.substeps)
 
+        prior = _prior_terms(model, x_pred, P_pred, z, u)
+        info = prior.info
+
         def assimilate(splits):
-            return update(
-                model, x_pred, P_pred, z, u, iterations=options.iterations, splits=splits,
+            return _assimilate(
+                model, x_pred, P_pred, u, prior, iterations=options.iterations, splits=splits,
                 split_ratio=options.split_ratio, bounds=bounds,
             )  # fmt: skip
 
         if head == 0:
-            x_post, P_post, info = assimilate(1)
+            x_post, P_post = assimilate(1)
         else:
-            # One scan with a branch, not a scan per phase: the prediction, health check
-            # and outputs are then traced and compiled once (a smaller, faster-compiling
-            # program, in particular its derivatives).
-            x_post, P_post, info = jax.lax.cond(
+            # One scan with a branch on the assimilation only, not a scan per phase: the
+            # prediction, prior linearisation, health check and outputs are then traced and
+            # compiled once (a smaller, faster-compiling program, derivatives above all).
+            x_post, P_post = jax.lax.cond(
                 index < head, lambda: assimilate(options.splits), lambda: assimilate(1)
             )
         healthy = (
