@@ -290,7 +290,7 @@ def split_weights(splits: int, ratio: float) -> np.ndarray:
 
 class _Prior(NamedTuple):
     """What every way of assimilating one sample shares: the masked measurement and R, the
-    prior linearisation and what the update reports."""
+    prior linearisation with its gain K, and what the update reports."""
 
     z_filled: Array
     mask: Array
@@ -298,6 +298,7 @@ class _Prior(NamedTuple):
     R_eff: Array
     y: Array
     H: Array
+    K: Array
     info: UpdateInfo
 
 
@@ -317,13 +318,13 @@ def _prior_terms(model, x, P, z, u) -> _Prior:
     R_eff = R * pair + jnp.diag(1.0 - mask)
     z_filled = jnp.where(present, z, 0.0)
     y, H = (z_filled - z_lin) * mask, H * mask[:, None]
-    S, chol, _ = _gain(P, H, R_eff)
+    S, chol, K = _gain(P, H, R_eff)
     white = cho_solve_unrolled(chol, y[:, None])[:, 0]
     nis = y @ white
     count = jnp.sum(mask)
     loglik = -0.5 * (nis + logdet_from_cholesky(chol) + count * jnp.log(2.0 * jnp.pi))
     info = UpdateInfo(y, S, loglik, nis, jnp.sum(present.astype(jnp.int32)))
-    return _Prior(z_filled, mask, jnp.any(present), R_eff, y, H, info)
+    return _Prior(z_filled, mask, jnp.any(present), R_eff, y, H, K, info)
 
 
 def _gain(P, H, R):
@@ -340,12 +341,13 @@ def _assimilate(model, x, P, u, prior: _Prior, *, iterations, splits, split_rati
         z_lin, H = _value_and_jacobian(model.measurement, 0, x_lin, u)
         return (prior.z_filled - z_lin) * prior.mask, H * prior.mask[:, None]
 
-    def sub_update(x, P, R_sub, y, H):
+    def sub_update(x, P, R_sub, y, H, K):
+        # (y, H, K): the linearisation at x and its gain for R_sub.
         x_ref = x
         for i in range(iterations):
             if i > 0:
                 y, H = linearise(x)
-            _, _, K = _gain(P, H, R_sub)
+                _, _, K = _gain(P, H, R_sub)
             x = x_ref + K @ (y - H @ (x_ref - x))
         IKH = eye - K @ H
         P = symmetrize(IKH @ P @ IKH.T + K @ R_sub @ K.T)
@@ -357,12 +359,16 @@ def _assimilate(model, x, P, u, prior: _Prior, *, iterations, splits, split_rati
         return jnp.where(prior.measured, x_c, x), jnp.where(prior.measured, P_c, P)
 
     if splits == 1:
-        return sub_update(x, P, prior.R_eff, prior.y, prior.H)
+        # The prior's gain, not a second one: inside the split-start branch XLA could not
+        # share it with `_prior_terms`.
+        return sub_update(x, P, prior.R_eff, prior.y, prior.H, prior.K)
 
     # A scan, not an unrolled loop: the compiled program stays the size of one update.
     def body(carry, beta):
         x, P = carry
-        return sub_update(x, P, prior.R_eff / beta, *linearise(x)), None
+        R_sub = prior.R_eff / beta
+        y, H = linearise(x)
+        return sub_update(x, P, R_sub, y, H, _gain(P, H, R_sub)[2]), None
 
     weights = jnp.asarray(split_weights(splits, split_ratio), dtype=x.dtype)
     (x, P), _ = jax.lax.scan(body, (x, P), weights)
