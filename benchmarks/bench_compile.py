@@ -98,7 +98,7 @@ def child(program: str, cache: str | None, launched: float, batch: int) -> dict:
     out["import_s"] = time.perf_counter() - start
     out["cache_files_before"] = _count_files(cache)
     if program == "nd":
-        from vke_jax.estimators import default_nd_model, run_nd
+        from vke_jax.estimators.thesis import default_nd_model, run_nd
 
         start = time.perf_counter()
         traj = vke.simulate(vke.VehicleParams(), vke.BurckhardtParams(), vke.ThesisManeuver())
@@ -125,7 +125,7 @@ def child(program: str, cache: str | None, launched: float, batch: int) -> dict:
         out["program_compile_s"] = out["lower_s"] + out["compile_s"]
         out["to_result_s"] = out["program_compile_s"] + out["first_run_s"]
     else:
-        from vke_jax.montecarlo import monte_carlo
+        from vke_jax.workflows.montecarlo import monte_carlo
 
         e = np.linspace(0.0, 1.0, batch)
         start = time.perf_counter()
@@ -211,8 +211,8 @@ def length_part(batch: int, repeats: int) -> None:
     import numpy as np
 
     import vke_jax as vke
-    from vke_jax.estimators import default_nd_model, run_ls, run_nd
-    from vke_jax.filters.linear_stochastic import LinearStochasticModel
+    from vke_jax.estimators.thesis import default_nd_model, run_ls, run_nd
+    from vke_jax.filters.models.linear_stochastic import LinearStochasticModel
 
     print(f"Part 2: run length, this process, B = {batch}; all four programs compiled first, "
           f"then timed in {repeats} interleaved rounds (T, 2T, T, 2T, ...), best of each\n",

@@ -25,19 +25,19 @@ import jax.numpy as jnp
 import numpy as np
 
 import vke_jax as vke
-from vke_jax.estimators import (
+from vke_jax.estimators.thesis import (
     CONTINUOUS_ND_SUSPENSION_P0,
     DEFAULT_ND_OPTIONS,
     ESTIMATE_NAMES,
     default_nd_model,
     truth_of,
 )
+from vke_jax.evaluation.metrics import rmse, window_mask
 from vke_jax.filters.continuous import failure_message, run_continuous_filter
 from vke_jax.filters.ekf import run_filter
-from vke_jax.filters.linear_stochastic import LinearStochasticModel, ls_initial_state
-from vke_jax.filters.nonlinear_deterministic import nd_initial_state
-from vke_jax.metrics import rmse, window_mask
-from vke_jax.reproduction import THESIS_OFFSETS
+from vke_jax.filters.models.linear_stochastic import LinearStochasticModel, ls_initial_state
+from vke_jax.filters.models.nonlinear_deterministic import nd_initial_state
+from vke_jax.workflows.reproduction import THESIS_OFFSETS
 
 MAX_STEPS = 200_000
 

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 
 import vke_jax as vk
 from vke_jax.filters.ekf import FilterOptions
-from vke_jax.fitting import (
+from vke_jax.workflows.tuning import (
     TuningBatch,
     apply_unconstrained,
     initial_unconstrained,

@@ -1,7 +1,7 @@
 """Benchmark `vke estimate` on a long log: rows/s of the streamed, chunked CSV path.
 
 Simulates the thesis manoeuvre followed by cruising for `--rows` samples at 1 kHz, writes the
-noisy log CSV (not timed), then runs `vke_jax.logs.estimate_csv` twice with the ND filter:
+noisy log CSV (not timed), then runs `vke_jax.workflows.logs.estimate_csv` twice with the ND filter:
 the first run includes compiling the two chunk programs, the second is warm. Each run is a
 validation pass over the file plus a read-filter-write pass, `--chunk` rows at a time; the
 peak resident memory (ru_maxrss) shows that memory does not grow with the log.
@@ -20,8 +20,8 @@ import jax
 import numpy as np
 
 import vke_jax as vke
-from vke_jax.io import write_csv
-from vke_jax.logs import estimate_csv
+from vke_jax.io.files import write_csv
+from vke_jax.workflows.logs import estimate_csv
 
 
 def make_log(path: str, rows: int) -> None:

@@ -28,7 +28,7 @@ def measure(batches, estimators, max_chunk, devices):
     import numpy as np
 
     import vke_jax  # noqa: F401  (float64)
-    from vke_jax.montecarlo import monte_carlo
+    from vke_jax.workflows.montecarlo import monte_carlo
 
     rows = []
     for B in batches:

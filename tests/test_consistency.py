@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from vke_jax import consistency
+from vke_jax.evaluation import consistency
 from vke_jax.filters.ekf import AbstractDesignModel, FilterOptions, run_filter
 
 STEP = 0.1  # sample interval of the linear model [s]

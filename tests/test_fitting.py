@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 import vke_jax as vk
-from vke_jax.fitting import (
+from vke_jax.evaluation.metrics import friction_curve_error, rmse, window_mask
+from vke_jax.workflows.tuning import (
     ROBUST_ND_NLL,
     Trainable,
     TuningBatch,
@@ -24,7 +25,6 @@ from vke_jax.fitting import (
     smoothing_width,
     student_t_nll,
 )
-from vke_jax.metrics import friction_curve_error, rmse, window_mask
 
 
 def _batch(traj, seeds, e=0.5):
@@ -322,7 +322,7 @@ def test_nd_burckhardt_shape_recovered_by_nll(thesis_traj_250):
 def test_nd_lambda_noise_tuned_by_nll_follows_the_drop_faster(thesis_traj_250):
     """Demonstration 3 at a small size: NLL raises q_lambda; lambda reaches the new level
     after the 0.6 s drop sooner than with the thesis' Q = 0."""
-    from vke_jax.consistency import friction_recovery_time
+    from vke_jax.evaluation.consistency import friction_recovery_time
 
     traj = thesis_traj_250
     train, test = _batch(traj, [0, 1]), _batch(traj, [1000, 1001])

@@ -1,12 +1,12 @@
-"""`vke_jax.logs`: log validation (one broken file per rule) and the arrays API."""
+"""`vke_jax.workflows.logs`: log validation (one broken file per rule) and the arrays API."""
 
 import csv
 
 import numpy as np
 import pytest
 
-from vke_jax.io import write_csv
-from vke_jax.logs import (
+from vke_jax.io.files import write_csv
+from vke_jax.workflows.logs import (
     MIN_ROWS,
     estimate,
     estimate_csv,

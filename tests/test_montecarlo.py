@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from vke_jax.cli import main
-from vke_jax.montecarlo import Dispersion, monte_carlo
+from vke_jax.workflows.montecarlo import Dispersion, monte_carlo
 
 CHUNK = 8
 ND = dict(estimators=("nd",), chunk_size=CHUNK, keep=2, progress=False)
@@ -36,7 +36,7 @@ import jax
 jax.config.update("jax_num_cpu_devices", 2)
 import numpy as np
 import vke_jax
-from vke_jax.montecarlo import monte_carlo
+from vke_jax.workflows.montecarlo import monte_carlo
 
 assert len(jax.devices()) == 2, jax.devices()
 e, seeds = np.load({inp!r})["e"], np.load({inp!r})["seeds"]
@@ -156,7 +156,7 @@ def test_batched_maneuver():
     """One manoeuvre per run (a batch axis on its leaves); reuses the per-run executable."""
     import equinox as eqx
 
-    from vke_jax.maneuvers import ThesisManeuver
+    from vke_jax.vehicle.maneuvers import ThesisManeuver
 
     torque = np.linspace(600.0, 1400.0, 7)
     maneuver = jax.tree.map(lambda a: np.full(7, a, float), ThesisManeuver())

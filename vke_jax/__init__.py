@@ -9,7 +9,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from .compilation_cache import enable_compilation_cache  # noqa: E402
-from .estimators import (  # noqa: E402
+from .estimators.thesis import (  # noqa: E402
     DEFAULT_ND_OPTIONS,
     ESTIMATE_NAMES,
     default_nd_model,
@@ -26,13 +26,13 @@ from .filters.ekf import (  # noqa: E402
     run_filter,
     update,
 )
-from .filters.kinematic import kinematic_estimate  # noqa: E402
-from .filters.linear_stochastic import LinearStochasticModel, ls_initial_state  # noqa: E402
-from .filters.nonlinear_deterministic import (  # noqa: E402
+from .filters.models.kinematic import kinematic_estimate  # noqa: E402
+from .filters.models.linear_stochastic import LinearStochasticModel, ls_initial_state  # noqa: E402
+from .filters.models.nonlinear_deterministic import (  # noqa: E402
     NonlinearDeterministicModel,
     nd_initial_state,
 )
-from .maneuvers import (  # noqa: E402
+from .vehicle.maneuvers import (  # noqa: E402
     MANEUVERS,
     AbstractManeuver,
     FrictionRamp,
@@ -42,15 +42,13 @@ from .maneuvers import (  # noqa: E402
     TabulatedManeuver,
     ThesisManeuver,
 )
-from .reproduction import reproduce, summarize  # noqa: E402
-from .sensors import (  # noqa: E402
+from .vehicle.params import (  # noqa: E402
     DEFAULT_R0,
+    ROAD_SURFACES,
     SENSOR_NAMES,
-    sample_sensors,
-    smooth_wheel_speeds,
-    true_measurements,
-)
-from .vehicle.params import ROAD_SURFACES, BurckhardtParams, VehicleParams  # noqa: E402
+    BurckhardtParams,
+    VehicleParams,
+)  # noqa: E402
 from .vehicle.plant import (  # noqa: E402
     FORCE_NAMES,
     MIN_SPEED,
@@ -63,7 +61,13 @@ from .vehicle.plant import (  # noqa: E402
     sample_times,
     simulate,
 )
+from .vehicle.sensors import (  # noqa: E402
+    sample_sensors,
+    smooth_wheel_speeds,
+    true_measurements,
+)
 from .vehicle.tire import axle_slip, burckhardt_mu, burckhardt_mu_over_s, tire_forces  # noqa: E402
+from .workflows.reproduction import reproduce, summarize  # noqa: E402
 
 __version__ = "0.1.0"
 

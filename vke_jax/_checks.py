@@ -5,7 +5,10 @@ checked inside the computation with `eqx.error_if` where it matters.
 """
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+
+from ._types import Array, ArrayLike, Float
 
 
 def is_concrete(value) -> bool:
@@ -64,3 +67,17 @@ def check_covariance(name: str, matrix, *, definite: bool = True) -> None:
         raise ValueError(
             f"{name} must be positive semidefinite; its smallest eigenvalue is {smallest:.3g}."
         )
+
+
+def as_covariance(
+    R: Float[ArrayLike, "..."] | tuple, dim: int, name: str, *, definite: bool = True
+) -> Float[Array, "n n"]:
+    """A covariance from a (dim,) diagonal or a (dim, dim) matrix, checked positive
+    definite (or semidefinite with `definite=False`) when its values are concrete."""
+    R = jnp.asarray(R, float)
+    if R.shape == (dim,):
+        R = jnp.diag(R)
+    if R.shape != (dim, dim):
+        raise ValueError(f"{name} must have shape ({dim},) or ({dim}, {dim}), got {R.shape}.")
+    check_covariance(name, R, definite=definite)
+    return R

@@ -11,7 +11,7 @@ from helpers import ScalarModel
 
 from vke_jax.filters.constraints import truncate, truncated_moments
 from vke_jax.filters.ekf import FilterOptions, run_filter
-from vke_jax.filters.nonlinear_deterministic import NonlinearDeterministicModel
+from vke_jax.filters.models.nonlinear_deterministic import NonlinearDeterministicModel
 
 moments = jax.jit(truncated_moments)
 

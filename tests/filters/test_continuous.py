@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from vke_jax.estimators import CONTINUOUS_ND_SUSPENSION_P0, default_nd_model
+from vke_jax.estimators.thesis import CONTINUOUS_ND_SUSPENSION_P0, default_nd_model
 from vke_jax.filters.continuous import (
     ContinuousSolveError,
     _error_norm,
@@ -17,12 +17,12 @@ from vke_jax.filters.continuous import (
     run_continuous_filter,
 )
 from vke_jax.filters.ekf import AbstractDesignModel, run_filter
-from vke_jax.filters.nonlinear_deterministic import nd_initial_state
-from vke_jax.maneuvers import ThesisManeuver
-from vke_jax.reproduction import THESIS_OFFSETS
-from vke_jax.sensors import sample_sensors
+from vke_jax.filters.models.nonlinear_deterministic import nd_initial_state
+from vke_jax.vehicle.maneuvers import ThesisManeuver
 from vke_jax.vehicle.params import BurckhardtParams, VehicleParams
 from vke_jax.vehicle.plant import simulate
+from vke_jax.vehicle.sensors import sample_sensors
+from vke_jax.workflows.reproduction import THESIS_OFFSETS
 
 
 class LinearModel(AbstractDesignModel):

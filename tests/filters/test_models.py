@@ -11,18 +11,21 @@ import pytest
 from helpers import tree_allclose
 
 from vke_jax import BurckhardtParams, ThesisManeuver, VehicleParams, simulate
-from vke_jax.estimators import (
+from vke_jax.estimators.thesis import (
     DEFAULT_ND_OPTIONS,
     DEFAULT_ND_SUSPENSION_P0,
     default_nd_model,
     run_kinematic,
 )
+from vke_jax.evaluation.metrics import rmse, window_mask
 from vke_jax.filters.ekf import run_filter
-from vke_jax.filters.kinematic import kinematic_estimate
-from vke_jax.filters.linear_stochastic import LinearStochasticModel
-from vke_jax.filters.nonlinear_deterministic import NonlinearDeterministicModel, nd_initial_state
-from vke_jax.metrics import rmse, window_mask
-from vke_jax.sensors import sample_sensors, true_measurements
+from vke_jax.filters.models.kinematic import kinematic_estimate
+from vke_jax.filters.models.linear_stochastic import LinearStochasticModel
+from vke_jax.filters.models.nonlinear_deterministic import (
+    NonlinearDeterministicModel,
+    nd_initial_state,
+)
+from vke_jax.vehicle.sensors import sample_sensors, true_measurements
 
 RATE = 1000.0
 DURATION = 1.0

@@ -4,8 +4,14 @@ import argparse
 import os
 import time
 
-from ..io import ensure_writable_file, load_filter_params
-from ..logs import DEFAULT_CHUNK, default_output_path, estimate_csv, plot_estimate, required_columns
+from ..io.files import ensure_writable_file, load_filter_params
+from ..workflows.logs import (
+    DEFAULT_CHUNK,
+    default_output_path,
+    estimate_csv,
+    plot_estimate,
+    required_columns,
+)
 
 NAME = "estimate"
 

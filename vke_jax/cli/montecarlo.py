@@ -17,8 +17,8 @@ import time
 
 import numpy as np
 
-from ..io import ensure_writable_dir, write_json
-from ..maneuvers import MANEUVERS
+from ..io.files import ensure_writable_dir, write_json
+from ..vehicle.maneuvers import MANEUVERS
 from ._args import parse_offsets
 
 NAME = "montecarlo"
@@ -113,7 +113,7 @@ def _batch(args):
 
 def write_runs_csv(path: str, result) -> None:
     """One row per run and estimator: run, e, seed, vx0, estimator, rmse_*, ..., diverged."""
-    from ..estimators import ESTIMATE_NAMES
+    from ..estimators.thesis import ESTIMATE_NAMES
 
     columns = ["run", "e", "seed", "vx0", "estimator", *[f"rmse_{q}" for q in ESTIMATE_NAMES],
                "nees_mean", "nis_mean", "lam_rmse", "lam_recovery_time", "diverged_time",
@@ -146,9 +146,9 @@ def write_figures(result, out: str) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..consistency import chi2_bounds
-    from ..estimators import ESTIMATE_NAMES
-    from ..montecarlo import NEES_DOF, NIS_DOF
+    from ..estimators.thesis import ESTIMATE_NAMES
+    from ..evaluation.consistency import chi2_bounds
+    from ..workflows.montecarlo import NEES_DOF, NIS_DOF
 
     ts = result.ts
     names = result.estimators
@@ -222,7 +222,7 @@ def run(args: argparse.Namespace) -> int:
     """Run `vke montecarlo`."""
     # First: the device count (only possible before JAX's backend starts), then the checks.
     set_cpu_devices(args.devices)
-    from ..montecarlo import ESTIMATORS, monte_carlo
+    from ..workflows.montecarlo import ESTIMATORS, monte_carlo
 
     unknown = [n for n in args.estimators if n not in ESTIMATORS]
     if unknown or not args.estimators:

@@ -4,10 +4,10 @@ import argparse
 import os
 import time
 
-from ..estimators import truth_of
+from ..estimators.thesis import truth_of
 from ..filters.continuous import FORMS, ContinuousOptions
-from ..io import ensure_writable_dir, load_filter_params, write_json
-from ..reproduction import (
+from ..io.files import ensure_writable_dir, load_filter_params, write_json
+from ..workflows.reproduction import (
     MODES,
     THESIS_OFFSETS,
     THESIS_TABLE3,
@@ -261,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
     write_json(os.path.join(out, "summary.json"), summary)
     if not args.no_figures:
         say("drawing figures")
-        from ..plots import reproduction_figures
+        from ..plots.figures import reproduction_figures
 
         reproduction_figures(rep, truth_of(rep.traj), out)
     write_summary_md(os.path.join(out, "summary.md"), summary, time.perf_counter() - start)

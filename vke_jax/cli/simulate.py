@@ -5,11 +5,11 @@ import argparse
 import jax
 import numpy as np
 
-from ..io import ensure_writable_file, write_csv
-from ..maneuvers import MANEUVERS
-from ..sensors import sample_sensors
+from ..io.files import ensure_writable_file, write_csv
+from ..vehicle.maneuvers import MANEUVERS
 from ..vehicle.params import BurckhardtParams, VehicleParams
 from ..vehicle.plant import simulate
+from ..vehicle.sensors import sample_sensors
 
 NAME = "simulate"
 TRUE_COLUMNS = (

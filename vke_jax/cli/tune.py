@@ -10,9 +10,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..estimators import ESTIMATE_NAMES, default_nd_model, run_ls, run_nd, truth_of
-from ..filters.linear_stochastic import LinearStochasticModel
-from ..fitting import (
+from ..estimators.thesis import ESTIMATE_NAMES, default_nd_model, run_ls, run_nd, truth_of
+from ..evaluation.metrics import friction_curve_error, rmse, window_mask
+from ..filters.models.linear_stochastic import LinearStochasticModel
+from ..io.files import ensure_writable_dir, save_filter_params, write_json
+from ..vehicle.maneuvers import ThesisManeuver
+from ..vehicle.params import BurckhardtParams, VehicleParams
+from ..vehicle.plant import simulate
+from ..vehicle.sensors import sample_sensors
+from ..workflows.tuning import (
     DEFAULT_SCALES,
     ROBUST_ND_NLL,
     TUNE_TARGETS,
@@ -24,12 +30,6 @@ from ..fitting import (
     scale_tire_to_unit_c1,
     smoothing_width,
 )
-from ..io import ensure_writable_dir, save_filter_params, write_json
-from ..maneuvers import ThesisManeuver
-from ..metrics import friction_curve_error, rmse, window_mask
-from ..sensors import sample_sensors
-from ..vehicle.params import BurckhardtParams, VehicleParams
-from ..vehicle.plant import simulate
 
 NAME = "tune"
 INIT_KEYS = ("c1", "c2", "c3", "q_lambda", "q", "r")
@@ -259,7 +259,7 @@ def _held_out(filter_kind, window, model, traj, z, e):
 
 def plot_history(history, trainables, path) -> str:
     """PNG of the loss curve and of the tuned parameters' paths; returns `path`."""
-    from ..plots import plt
+    from ..plots.figures import plt
 
     fig, axes = plt.subplots(1 + len(trainables), 1, figsize=(7, 2.4 * (1 + len(trainables))))
     axes = np.atleast_1d(axes)

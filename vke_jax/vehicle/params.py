@@ -16,6 +16,11 @@ from .._types import ScalarLike
 PitchModel = Literal["thesis", "textbook"]
 ZeroSlipRule = Literal["exact", "threshold"]
 
+# The sensor vector z of the plant (thesis eqs (10)-(12)) and its per-sample noise
+# covariance R0 (MODEL.md section 6) [rad^2/s^2, rad^2/s^2, rad^2/s^2, m^2/s^4, m^2/s^4].
+SENSOR_NAMES = ("r", "omega_f", "omega_r", "ax", "ay")
+DEFAULT_R0 = (1e-5, 0.1, 0.1, 0.01, 0.01)
+
 
 class VehicleParams(eqx.Module):
     """Single-track vehicle with pitch/heave suspension (thesis Table 1). SI units.

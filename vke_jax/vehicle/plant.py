@@ -12,7 +12,6 @@ import numpy as np
 
 from .._checks import check_finite, is_concrete
 from .._types import Array, ArrayLike, Bool, Float, Int, RealLike, ScalarLike
-from ..maneuvers import AbstractManeuver
 from .body import (
     heave_pitch_accelerations,
     normal_loads,
@@ -20,6 +19,7 @@ from .body import (
     suspension_forces,
     wheel_accelerations,
 )
+from .maneuvers import AbstractManeuver
 from .params import BurckhardtParams, VehicleParams
 from .tire import tire_forces
 

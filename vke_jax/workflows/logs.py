@@ -43,11 +43,11 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .estimators import DEFAULT_ND_OPTIONS, default_nd_model
-from .filters.ekf import FilterOptions, run_filter
-from .filters.kinematic import kinematic_estimate
-from .filters.linear_stochastic import THESIS_P0, LinearStochasticModel
-from .filters.nonlinear_deterministic import NonlinearDeterministicModel
+from ..estimators.thesis import DEFAULT_ND_OPTIONS, default_nd_model
+from ..filters.ekf import FilterOptions, run_filter
+from ..filters.models.kinematic import kinematic_estimate
+from ..filters.models.linear_stochastic import THESIS_P0, LinearStochasticModel
+from ..filters.models.nonlinear_deterministic import NonlinearDeterministicModel
 
 FILTERS = ("nd", "ls", "kinematic")
 ESTIMATE_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr")
@@ -631,7 +631,7 @@ def estimate_csv(
 
 def plot_estimate(columns, table, path: str, title: str = "estimates from the log") -> str:
     """PNG of the estimates with +-2 sigma bands (vx, vy, r, the forces, lambda if present)."""
-    from .plots import plt
+    from ..plots.figures import plt
 
     names = [n for n in (*ESTIMATE_NAMES, "lam") if n in columns]
     t = table[:, columns.index("t")]

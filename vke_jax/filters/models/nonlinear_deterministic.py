@@ -15,17 +15,17 @@ the filter follow a change of road friction.
 import jax.numpy as jnp
 import numpy as np
 
-from .._types import Array, Float, ScalarLike
-from ..sensors import DEFAULT_R0, as_covariance
-from ..vehicle.body import (
+from ..._checks import as_covariance
+from ..._types import Array, Float, ScalarLike
+from ...vehicle.body import (
     heave_pitch_accelerations,
     normal_loads,
     planar_accelerations,
     suspension_forces,
 )
-from ..vehicle.params import BurckhardtParams, VehicleParams
-from ..vehicle.tire import tire_forces
-from .ekf import AbstractDesignModel
+from ...vehicle.params import DEFAULT_R0, BurckhardtParams, VehicleParams
+from ...vehicle.tire import tire_forces
+from ..ekf import AbstractDesignModel
 
 ND_STATE_NAMES = ("vx", "vy", "r", "z_s", "z_s_dot", "theta", "theta_dot", "lam")
 ESTIMATE_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr", "lam")

@@ -15,11 +15,11 @@ setting, reproduced honestly; `vke tune` fixes it by gradient.
 
 import jax.numpy as jnp
 
-from .._types import Array, Float, ScalarLike
-from ..sensors import DEFAULT_R0, as_covariance
-from ..vehicle.body import planar_accelerations, wheel_accelerations
-from ..vehicle.params import VehicleParams
-from .ekf import AbstractDesignModel
+from ..._checks import as_covariance
+from ..._types import Array, Float, ScalarLike
+from ...vehicle.body import planar_accelerations, wheel_accelerations
+from ...vehicle.params import DEFAULT_R0, VehicleParams
+from ..ekf import AbstractDesignModel
 
 LS_STATE_NAMES = (
     "vx", "vy", "r", "omega_f", "omega_r",

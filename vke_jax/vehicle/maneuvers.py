@@ -25,8 +25,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import check_finite, check_positive, is_concrete
-from ._types import Array, ArrayLike, Float, ScalarLike
+from .._checks import check_finite, check_positive, is_concrete
+from .._types import Array, ArrayLike, Float, ScalarLike
 
 
 class AbstractManeuver(eqx.Module):

@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._types import Array, Float
-from .estimators import (
+from .._types import Array, Float
+from ..estimators.thesis import (
     CONTINUOUS_ND_SUSPENSION_P0,
     DEFAULT_ND_OPTIONS,
     ESTIMATE_NAMES,
@@ -29,13 +29,13 @@ from .estimators import (
     thesis_nd_model,
     truth_of,
 )
-from .filters.continuous import ContinuousOptions, solve_failures, summarize_stats
-from .filters.linear_stochastic import LinearStochasticModel
-from .maneuvers import ThesisManeuver
-from .metrics import rmse, window_mask
-from .sensors import sample_sensors
-from .vehicle.params import BurckhardtParams, VehicleParams
-from .vehicle.plant import Trajectory, simulate
+from ..evaluation.metrics import rmse, window_mask
+from ..filters.continuous import ContinuousOptions, solve_failures, summarize_stats
+from ..filters.models.linear_stochastic import LinearStochasticModel
+from ..vehicle.maneuvers import ThesisManeuver
+from ..vehicle.params import BurckhardtParams, VehicleParams
+from ..vehicle.plant import Trajectory, simulate
+from ..vehicle.sensors import sample_sensors
 
 ESTIMATORS = ("kinematic", "ls", "nd", "nd_thesis")
 # Quantities each estimator reports (the kinematic one has only vx, vy).

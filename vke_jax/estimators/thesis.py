@@ -9,13 +9,13 @@ EKF that the thesis' discrete equivalent would be.
 import equinox as eqx
 import jax.numpy as jnp
 
-from ._types import Array, Float, ScalarLike
-from .filters.continuous import ContinuousOptions, ContinuousStats, run_continuous_filter
-from .filters.ekf import FilterOptions, FilterResult, run_filter
-from .filters.kinematic import kinematic_estimate
-from .filters.linear_stochastic import LinearStochasticModel, ls_initial_state
-from .filters.nonlinear_deterministic import NonlinearDeterministicModel, nd_initial_state
-from .vehicle.plant import Trajectory
+from .._types import Array, Float, ScalarLike
+from ..filters.continuous import ContinuousOptions, ContinuousStats, run_continuous_filter
+from ..filters.ekf import FilterOptions, FilterResult, run_filter
+from ..filters.models.kinematic import kinematic_estimate
+from ..filters.models.linear_stochastic import LinearStochasticModel, ls_initial_state
+from ..filters.models.nonlinear_deterministic import NonlinearDeterministicModel, nd_initial_state
+from ..vehicle.plant import Trajectory
 
 ESTIMATE_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr")
 

@@ -2,8 +2,8 @@
 
 import jax.numpy as jnp
 
-from .._types import Array, Float
-from ..vehicle.params import VehicleParams
+from ..._types import Array, Float
+from ...vehicle.params import VehicleParams
 
 
 def kinematic_estimate(

@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._linalg import cho_solve_unrolled, cholesky_unrolled, symmetrize
-from ._types import Array, Bool, Float, ScalarLike
+from .._linalg import cho_solve_unrolled, cholesky_unrolled, symmetrize
+from .._types import Array, Bool, Float, ScalarLike
 
 
 def nees_step(err: Float[Array, " n"], P: Float[Array, "n n"]) -> Float[Array, ""]:

@@ -43,7 +43,7 @@ single-host paths (1 device, 2 CPU devices, 1 GPU) are what the tests check.
 
 Example:
     >>> import numpy as np
-    >>> from vke_jax.montecarlo import monte_carlo
+    >>> from vke_jax.workflows.montecarlo import monte_carlo
     >>> res = monte_carlo(np.linspace(0, 1, 16), estimators=("nd",))  # doctest: +SKIP
     >>> res.summary()["nd"]["rmse_mean"]["vx"]  # doctest: +SKIP
 """
@@ -60,9 +60,9 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from . import consistency
-from ._types import ArrayLike, PRNGKeyArray, RealLike
-from .estimators import (
+from .._checks import as_covariance
+from .._types import ArrayLike, PRNGKeyArray, RealLike
+from ..estimators.thesis import (
     DEFAULT_ND_OPTIONS,
     ESTIMATE_NAMES,
     default_nd_model,
@@ -71,14 +71,15 @@ from .estimators import (
     run_nd,
     truth_of,
 )
-from .filters.ekf import FilterOptions
-from .filters.linear_stochastic import FORCE_INDEX, LinearStochasticModel
-from .filters.nonlinear_deterministic import NonlinearDeterministicModel
-from .maneuvers import AbstractManeuver, ThesisManeuver
-from .metrics import rmse, window_mask
-from .sensors import DEFAULT_R0, as_covariance, sample_sensors
-from .vehicle.params import BurckhardtParams, VehicleParams
-from .vehicle.plant import MIN_SPEED, initial_state, sample_times, simulate
+from ..evaluation import consistency
+from ..evaluation.metrics import rmse, window_mask
+from ..filters.ekf import FilterOptions
+from ..filters.models.linear_stochastic import FORCE_INDEX, LinearStochasticModel
+from ..filters.models.nonlinear_deterministic import NonlinearDeterministicModel
+from ..vehicle.maneuvers import AbstractManeuver, ThesisManeuver
+from ..vehicle.params import DEFAULT_R0, BurckhardtParams, VehicleParams
+from ..vehicle.plant import MIN_SPEED, initial_state, sample_times, simulate
+from ..vehicle.sensors import sample_sensors
 
 ESTIMATORS = ("kinematic", "ls", "nd")
 REPORTED = {"kinematic": ("vx", "vy"), "ls": ESTIMATE_NAMES, "nd": ESTIMATE_NAMES}

@@ -2,8 +2,8 @@
 
 import jax.numpy as jnp
 
-from ._types import Array, Bool, Float
-from .vehicle.tire import burckhardt_mu
+from .._types import Array, Bool, Float
+from ..vehicle.tire import burckhardt_mu
 
 
 def window_mask(ts: Float[Array, " T"], window: tuple[float, float]) -> Bool[Array, " T"]:

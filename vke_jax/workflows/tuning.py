@@ -39,12 +39,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ._types import Array, Float
-from .estimators import ESTIMATE_NAMES, run_ls, run_nd, truth_of
-from .filters.ekf import FilterOptions
-from .metrics import window_mask
-from .sensors import check_smoothing_width, smooth_wheel_speeds
-from .vehicle.plant import Trajectory
+from .._types import Array, Float
+from ..estimators.thesis import ESTIMATE_NAMES, run_ls, run_nd, truth_of
+from ..evaluation.metrics import window_mask
+from ..filters.ekf import FilterOptions
+from ..vehicle.plant import Trajectory
+from ..vehicle.sensors import check_smoothing_width, smooth_wheel_speeds
 
 Transform = Literal["exp", "softplus", "identity", "diag_exp", "cholesky"]
 DEFAULT_SCALES = {"vx": 0.1, "vy": 0.1, "r": 0.01, "Fxf": 100.0, "Fyf": 100.0, "Fxr": 100.0,

@@ -9,27 +9,11 @@ rate is the rate of the trajectory (`simulate(..., rate=...)`).
 import jax
 import jax.numpy as jnp
 
-from ._checks import check_covariance
-from ._linalg import cholesky_unrolled
-from ._types import Array, ArrayLike, Float, PRNGKeyArray
-from .vehicle.plant import Trajectory
-
-SENSOR_NAMES = ("r", "omega_f", "omega_r", "ax", "ay")
-DEFAULT_R0 = (1e-5, 0.1, 0.1, 0.01, 0.01)
-
-
-def as_covariance(
-    R: Float[ArrayLike, "..."] | tuple, dim: int, name: str, *, definite: bool = True
-) -> Float[Array, "n n"]:
-    """A covariance from a (dim,) diagonal or a (dim, dim) matrix, checked positive
-    definite (or semidefinite with `definite=False`) when its values are concrete."""
-    R = jnp.asarray(R, float)
-    if R.shape == (dim,):
-        R = jnp.diag(R)
-    if R.shape != (dim, dim):
-        raise ValueError(f"{name} must have shape ({dim},) or ({dim}, {dim}), got {R.shape}.")
-    check_covariance(name, R, definite=definite)
-    return R
+from .._checks import as_covariance
+from .._linalg import cholesky_unrolled
+from .._types import Array, ArrayLike, Float, PRNGKeyArray
+from .params import DEFAULT_R0
+from .plant import Trajectory
 
 
 def true_measurements(traj: Trajectory) -> Float[Array, "T 5"]:

@@ -84,9 +84,9 @@ def load_filter_params(path: str):
     Raises:
         ValueError: naming the file and the problem (missing, not JSON, wrong keys).
     """
-    from .filters.linear_stochastic import LinearStochasticModel
-    from .filters.nonlinear_deterministic import NonlinearDeterministicModel
-    from .vehicle.params import BurckhardtParams
+    from ..filters.models.linear_stochastic import LinearStochasticModel
+    from ..filters.models.nonlinear_deterministic import NonlinearDeterministicModel
+    from ..vehicle.params import BurckhardtParams
 
     try:
         with open(path) as handle:
