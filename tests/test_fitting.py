@@ -259,7 +259,7 @@ def test_forward_mode_gradient_matches_reverse():
 
 
 def test_frozen_trainables_stay_and_share_the_compiled_gradient():
-    from vke_jax import fitting
+    from vke_jax.workflows import tuning as fitting
 
     params = {"a": 2.0, "b": jnp.array(3.0)}  # a Python float leaf, as from eqx.tree_at
     trainables = (Trainable("a", lambda p: p["a"], "identity"),
