@@ -22,6 +22,7 @@ gradients through a long run need memory for the carry only.
 """
 
 import abc
+from collections.abc import Mapping
 from typing import NamedTuple
 
 import equinox as eqx
@@ -51,6 +52,12 @@ class AbstractDesignModel(eqx.Module):
     @abc.abstractmethod
     def measurement_names(self) -> tuple[str, ...]:
         """Names of the measured signals, length m."""
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        """Names of the input signals, length p (what `select_signals` looks up; a model
+        that is only run on arrays may leave it empty)."""
+        return ()
 
     @abc.abstractmethod
     def dynamics(self, x: Float[Array, " n"], u: Float[Array, " p"]) -> Float[Array, " n"]:
@@ -101,6 +108,44 @@ class AbstractDesignModel(eqx.Module):
         that the filter applies by PDF truncation after each update.
         """
         return None
+
+
+def select_signals(
+    model: AbstractDesignModel, named: Mapping[str, ArrayLike]
+) -> tuple[Float[Array, "T p"], Float[Array, "T m"]]:
+    """The model's inputs and measurements, picked by name from a record of named signals.
+
+    Args:
+        model: the design model (its `input_names` and `measurement_names`).
+        named: {signal name: (T,) array}, e.g. the columns of a log or of a simulated
+            sensor record; extra signals are ignored.
+
+    Returns:
+        (us (T, p), zs (T, m)) in the model's order.
+
+    Raises:
+        ValueError: naming a signal the model needs that `named` lacks.
+
+    Example:
+        >>> from vke_jax import NonlinearDeterministicModel
+        >>> ones = jnp.ones(4)
+        >>> named = {n: ones for n in ("delta", "omega_f", "omega_r", "r", "ax", "ay")}
+        >>> us, zs = select_signals(NonlinearDeterministicModel(), named)
+        >>> us.shape, zs.shape
+        ((4, 3), (4, 3))
+    """
+    for role, names in (("input", model.input_names), ("measurement", model.measurement_names)):
+        missing = [n for n in names if n not in named]
+        if missing:
+            raise ValueError(
+                f"{type(model).__name__} needs the {role} signal(s) {missing}; the record "
+                f"has {sorted(named)}."
+            )
+
+    def stack(names):
+        return jnp.stack([jnp.asarray(named[n], float) for n in names], -1)
+
+    return stack(model.input_names), stack(model.measurement_names)
 
 
 class FilterOptions(eqx.Module):
@@ -177,13 +222,6 @@ class FilterResult(eqx.Module):
     num_measured: Int[Array, " T"]
     diverged: Bool[Array, ""]
     diverged_index: Int[Array, ""]
-
-
-class _Carry(NamedTuple):
-    x: Array
-    P: Array
-    diverged: Array
-    diverged_index: Array
 
 
 def _rk4(f, x, h, k1):
@@ -442,6 +480,207 @@ def _check_run_inputs(model, x0, P0, ts, us, zs) -> None:
     check_covariance("R (measurement noise)", model.measurement_noise())
 
 
+class FilterState(NamedTuple):
+    """The filter's state between samples: what `step` carries from one sample to the next.
+
+    Attributes:
+        x: (n,) posterior mean at time t. P: (n, n) its covariance.
+        t: () time of the last sample assimilated [s].
+        u: (p,) input at that sample (held until the next one).
+        index: () number of samples assimilated so far (the split start looks at it).
+        diverged: () whether the run has diverged; from then on (x, P) hold the last good
+            estimate. diverged_index: () index of the first diverged sample, or the
+            `never` value given to `init_state`.
+    """
+
+    x: Float[Array, " n"]
+    P: Float[Array, "n n"]
+    t: Float[Array, ""]
+    u: Float[Array, " p"]
+    index: Int[Array, ""]
+    diverged: Bool[Array, ""]
+    diverged_index: Int[Array, ""]
+
+
+class StepOutput(NamedTuple):
+    """What `step` reports at one sample: the posterior, the outputs and the innovation."""
+
+    x: Float[Array, " n"]
+    P: Float[Array, "n n"]
+    outputs: Float[Array, " k"]
+    outputs_std: Float[Array, " k"]
+    info: UpdateInfo
+
+
+def init_state(
+    x0: Float[ArrayLike, " n"],
+    P0: Float[ArrayLike, "n n"],
+    t0: Float[ArrayLike, ""],
+    u0: Float[ArrayLike, " p"],
+    *,
+    never: int,
+) -> FilterState:
+    """The state before the first sample: the prior (x0, P0) at time t0 with input u0.
+
+    The first `step` (at t0) then predicts over dt = 0 and updates the prior.
+
+    Args:
+        x0: (n,) prior mean. P0: (n, n) prior covariance. t0: time of the first sample [s].
+        u0: (p,) input at the first sample. never: the `diverged_index` of a run that does
+            not diverge (e.g. the number of samples T).
+    """
+    return FilterState(
+        jnp.asarray(x0, float), jnp.asarray(P0, float), jnp.asarray(t0, float),
+        jnp.asarray(u0, float), jnp.array(0, jnp.int32), jnp.array(False),
+        jnp.array(never, jnp.int32),
+    )  # fmt: skip
+
+
+def model_bounds(model: AbstractDesignModel, options: "FilterOptions"):
+    """The state bounds `step` applies: `model.state_bounds()` with `constrain`, else None.
+
+    Raises:
+        ValueError: `constrain=True` for a model without bounds.
+    """
+    if not options.constrain:
+        return None
+    bounds = model.state_bounds()
+    if bounds is None:
+        raise ValueError(
+            f"FilterOptions(constrain=True) needs state bounds, but {type(model).__name__}"
+            ".state_bounds() returns None."
+        )
+    return bounds
+
+
+def step(
+    model: AbstractDesignModel,
+    state: FilterState,
+    t: Float[ArrayLike, ""],
+    u: Float[ArrayLike, " p"],
+    z: Float[ArrayLike, " m"],
+    *,
+    options: "FilterOptions | None" = None,
+) -> tuple[FilterState, StepOutput]:
+    """One sample of the continuous-discrete EKF: predict from `state.t` to t, update with z.
+
+    The prediction holds the previous sample's input `state.u`; the update uses u (NaN
+    entries of z are skipped). The first `options.split_samples` samples of a run (by
+    `state.index`) use the split update. A sample whose posterior is unhealthy (non-finite,
+    a non-positive variance, or `model.is_plausible` false) marks the run diverged, and the
+    state then holds its last good estimate. `run_filter` is a `lax.scan` of this function;
+    a long log can be run in pieces by carrying the returned state.
+
+    Args:
+        model: the design model. state: the filter state after the previous sample.
+        t: time of this sample [s], after `state.t`. u: (p,) input. z: (m,) measurement.
+        options: numerical settings (default `FilterOptions()`).
+
+    Returns:
+        (the new `FilterState`, the `StepOutput` of this sample).
+    """
+    options = FilterOptions() if options is None else options
+    bounds = model_bounds(model, options)
+    t = jnp.asarray(t, float)
+    u = jnp.asarray(u, float)
+    dt = t - state.t
+    x_pred, P_pred = predict(model, state.x, state.P, state.u, dt, substeps=options.substeps)
+
+    prior = _prior_terms(model, x_pred, P_pred, z, u)
+
+    def assimilate(splits):
+        return _assimilate(
+            model, x_pred, P_pred, u, prior, iterations=options.iterations, splits=splits,
+            split_ratio=options.split_ratio, bounds=bounds,
+        )  # fmt: skip
+
+    if options.splits == 1 or options.split_samples == 0:
+        x_post, P_post = assimilate(1)
+    else:
+        # One branch on the assimilation only: the prediction, prior linearisation, health
+        # check and outputs are then traced and compiled once (a smaller, faster-compiling
+        # program, derivatives above all).
+        x_post, P_post = jax.lax.cond(
+            state.index < options.split_samples,
+            lambda: assimilate(options.splits),
+            lambda: assimilate(1),
+        )
+    healthy = (
+        jnp.all(jnp.isfinite(x_post))
+        & jnp.all(jnp.isfinite(P_post))
+        & jnp.all(jnp.diagonal(P_post) > 0)
+        & model.is_plausible(x_post)
+    )
+    newly = ~state.diverged & ~healthy
+    diverged = state.diverged | ~healthy
+    x_out = jnp.where(diverged, state.x, x_post)
+    P_out = jnp.where(diverged, state.P, P_post)
+    y = model.outputs(x_out, u)
+    J = jax.jacfwd(model.outputs)(x_out, u)
+    y_var = jnp.einsum("kn,nm,km->k", J, P_out, J)
+    new_state = FilterState(
+        x_out, P_out, t, u, state.index + 1, diverged,
+        jnp.where(newly, state.index, state.diverged_index),
+    )  # fmt: skip
+    return new_state, StepOutput(x_out, P_out, y, jnp.sqrt(jnp.maximum(y_var, 0.0)), prior.info)
+
+
+def run_steps(
+    model: AbstractDesignModel,
+    state: FilterState,
+    ts: Float[ArrayLike, " T"],
+    us: Float[ArrayLike, "T p"],
+    zs: Float[ArrayLike, "T m"],
+    *,
+    options: "FilterOptions | None" = None,
+    valid: Bool[ArrayLike, " T"] | None = None,
+) -> tuple[FilterState, FilterResult]:
+    """`step` over a sequence of samples from a given state (a `lax.scan`); no checks.
+
+    Args:
+        model, options: as `step`. state: the state before ts[0] (`init_state`, or the
+            final state of a previous piece of the same record).
+        ts: (T,) sample times [s]. us: (T, p) inputs. zs: (T, m) measurements (NaN missing).
+        valid: (T,) False marks padding samples that leave the state unchanged (their rows
+            of the result are to be dropped); None: all samples are real.
+
+    Returns:
+        (the state after the last valid sample, the `FilterResult` of the T samples).
+    """
+    options = FilterOptions() if options is None else options
+
+    def body(state, inp):
+        t, u, z, ok = inp
+        new, out = step(model, state, t, u, z, options=options)
+        if valid is not None:
+            new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, state)
+        emitted = (out.x, jnp.diagonal(out.P), out.P if options.full_covariance else None,
+                   out.outputs, out.outputs_std, out.info)  # fmt: skip
+        return new, emitted
+
+    ts = jnp.asarray(ts, float)
+    ok = jnp.ones(ts.shape, bool) if valid is None else jnp.asarray(valid, bool)
+    sequence = (ts, jnp.asarray(us, float), jnp.asarray(zs, float), ok)
+    state, (x, P_diag, P_full, y, y_std, info) = jax.lax.scan(
+        jax.checkpoint(body) if options.checkpoint else body, state, sequence
+    )
+    return state, FilterResult(
+        ts=ts,
+        x=x,
+        P_diag=P_diag,
+        P=P_full,
+        outputs=y,
+        outputs_std=y_std,
+        innovation=info.innovation,
+        innovation_cov=info.innovation_cov,
+        loglik=info.loglik,
+        nis=info.nis,
+        num_measured=info.num_measured,
+        diverged=state.diverged,
+        diverged_index=state.diverged_index,
+    )
+
+
 def run_filter(
     model: AbstractDesignModel,
     x0: Float[ArrayLike, " n"],
@@ -450,13 +689,14 @@ def run_filter(
     us: Float[ArrayLike, "T p"],
     zs: Float[ArrayLike, "T m"],
     *,
-    options: FilterOptions | None = None,
+    options: "FilterOptions | None" = None,
 ) -> FilterResult:
     """Run the continuous-discrete EKF over one record of samples.
 
     The first sample is an update of the prior (x0, P0) at ts[0]; the filter then predicts
-    to each next sample time (with the previous sample's input held) and updates there.
-    NaN entries of `zs` are missing measurements and are skipped. Batch with `jax.vmap`.
+    to each next sample time (with the previous sample's input held) and updates there
+    (`step`). NaN entries of `zs` are missing measurements and are skipped. Batch with
+    `jax.vmap`.
 
     Args:
         model: the design model.
@@ -470,86 +710,21 @@ def run_filter(
         A `FilterResult`.
 
     Example:
-        >>> result = run_filter(model, x0, P0, ts, us, zs)  # doctest: +SKIP
-        >>> result.x.shape, bool(result.diverged)  # doctest: +SKIP
+        >>> from vke_jax import NonlinearDeterministicModel, nd_initial_state
+        >>> model = NonlinearDeterministicModel()
+        >>> x0, P0 = nd_initial_state(0.1)
+        >>> ts = jnp.linspace(0.0, 0.01, 11)
+        >>> us = jnp.tile(jnp.array([0.0, 75.0, 75.0]), (11, 1))
+        >>> zs = jnp.zeros((11, 3))
+        >>> result = run_filter(model, x0, P0, ts, us, zs)
+        >>> result.x.shape, bool(result.diverged)
+        ((11, 8), False)
     """
     options = FilterOptions() if options is None else options
     _check_run_inputs(model, x0, P0, ts, us, zs)
-    bounds = model.state_bounds() if options.constrain else None
-    if options.constrain and bounds is None:
-        raise ValueError(
-            f"FilterOptions(constrain=True) needs state bounds, but {type(model).__name__}"
-            ".state_bounds() returns None."
-        )
+    model_bounds(model, options)
+    T = np.shape(ts)[0]
     ts = jnp.asarray(ts, float)
-    x0 = jnp.asarray(x0, float)
-    P0 = jnp.asarray(P0, float)
     us = jnp.asarray(us, float)
-    zs = jnp.asarray(zs, float)
-    T = ts.shape[0]
-    dts = jnp.concatenate([jnp.zeros((1,), ts.dtype), jnp.diff(ts)])
-    u_prev = jnp.concatenate([us[:1], us[:-1]], axis=0)
-
-    head = min(options.split_samples, T) if options.splits > 1 else 0
-
-    def step(carry: _Carry, inp):
-        index, dt, u_hold, u, z = inp
-        # At the first sample dt = 0 and the prediction is the identity.
-        x_pred, P_pred = predict(model, carry.x, carry.P, u_hold, dt, substeps=options.substeps)
-
-        prior = _prior_terms(model, x_pred, P_pred, z, u)
-        info = prior.info
-
-        def assimilate(splits):
-            return _assimilate(
-                model, x_pred, P_pred, u, prior, iterations=options.iterations, splits=splits,
-                split_ratio=options.split_ratio, bounds=bounds,
-            )  # fmt: skip
-
-        if head == 0:
-            x_post, P_post = assimilate(1)
-        else:
-            # One scan with a branch on the assimilation only, not a scan per phase: the
-            # prediction, prior linearisation, health check and outputs are then traced and
-            # compiled once (a smaller, faster-compiling program, derivatives above all).
-            x_post, P_post = jax.lax.cond(
-                index < head, lambda: assimilate(options.splits), lambda: assimilate(1)
-            )
-        healthy = (
-            jnp.all(jnp.isfinite(x_post))
-            & jnp.all(jnp.isfinite(P_post))
-            & jnp.all(jnp.diagonal(P_post) > 0)
-            & model.is_plausible(x_post)
-        )
-        newly = ~carry.diverged & ~healthy
-        diverged = carry.diverged | ~healthy
-        x_out = jnp.where(diverged, carry.x, x_post)
-        P_out = jnp.where(diverged, carry.P, P_post)
-        y = model.outputs(x_out, u)
-        J = jax.jacfwd(model.outputs)(x_out, u)
-        y_var = jnp.einsum("kn,nm,km->k", J, P_out, J)
-        emitted = (x_out, jnp.diagonal(P_out), P_out if options.full_covariance else None,
-                   y, jnp.sqrt(jnp.maximum(y_var, 0.0)), info)  # fmt: skip
-        new_index = jnp.where(newly, index, carry.diverged_index)
-        return _Carry(x_out, P_out, diverged, new_index), emitted
-
-    carry = _Carry(x0, P0, jnp.array(False), jnp.array(T, dtype=jnp.int32))
-    sequence = (jnp.arange(T, dtype=jnp.int32), dts, u_prev, us, zs)
-    carry, (x, P_diag, P_full, y, y_std, info) = jax.lax.scan(
-        jax.checkpoint(step) if options.checkpoint else step, carry, sequence
-    )
-    return FilterResult(
-        ts=ts,
-        x=x,
-        P_diag=P_diag,
-        P=P_full,
-        outputs=y,
-        outputs_std=y_std,
-        innovation=info.innovation,
-        innovation_cov=info.innovation_cov,
-        loglik=info.loglik,
-        nis=info.nis,
-        num_measured=info.num_measured,
-        diverged=carry.diverged,
-        diverged_index=carry.diverged_index,
-    )
+    state = init_state(x0, P0, ts[0], us[0], never=T)
+    return run_steps(model, state, ts, us, zs, options=options)[1]
