@@ -98,7 +98,7 @@ def child(program: str, cache: str | None, launched: float, batch: int) -> dict:
     out["import_s"] = time.perf_counter() - start
     out["cache_files_before"] = _count_files(cache)
     if program == "nd":
-        from vke_jax.estimators.thesis import default_nd_model, run_nd
+        from vke_jax.estimators import default_nd_model, run_nd
 
         start = time.perf_counter()
         traj = vke.simulate(vke.VehicleParams(), vke.BurckhardtParams(), vke.ThesisManeuver())
@@ -211,7 +211,7 @@ def length_part(batch: int, repeats: int) -> None:
     import numpy as np
 
     import vke_jax as vke
-    from vke_jax.estimators.thesis import default_nd_model, run_ls, run_nd
+    from vke_jax.estimators import default_nd_model, run_ls, run_nd
     from vke_jax.filters.models.linear_stochastic import LinearStochasticModel
 
     print(f"Part 2: run length, this process, B = {batch}; all four programs compiled first, "

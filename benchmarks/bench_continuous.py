@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import vke_jax as vke
-from vke_jax.estimators.thesis import (
+from vke_jax.estimators import (
     CONTINUOUS_ND_SUSPENSION_P0,
     DEFAULT_ND_OPTIONS,
     ESTIMATE_NAMES,

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import vke_jax as vke
-from vke_jax.estimators.thesis import default_nd_model, run_nd
+from vke_jax.estimators import default_nd_model, run_nd
 from vke_jax.filters.ekf import FilterOptions
 
 E = bench_filters.E  # the same runs as bench_filters.py

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import vke_jax as vke
-from vke_jax.estimators.thesis import default_nd_model, run_ls, run_nd, thesis_nd_model
+from vke_jax.estimators import default_nd_model, run_ls, run_nd, thesis_nd_model
 from vke_jax.filters.models.linear_stochastic import LinearStochasticModel
 from vke_jax.workflows.reproduction import _estimate_all
 

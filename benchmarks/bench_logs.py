@@ -20,7 +20,7 @@ import jax
 import numpy as np
 
 import vke_jax as vke
-from vke_jax.io.files import write_csv
+from vke_jax.io import write_csv
 from vke_jax.workflows.logs import estimate_csv
 
 

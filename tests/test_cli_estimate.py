@@ -8,10 +8,10 @@ import pytest
 
 from vke_jax import BurckhardtParams, ThesisManeuver, VehicleParams, sample_sensors, simulate
 from vke_jax.cli import main
-from vke_jax.estimators.thesis import DEFAULT_ND_OPTIONS, default_nd_model
+from vke_jax.estimators import DEFAULT_ND_OPTIONS, default_nd_model
 from vke_jax.filters.ekf import run_filter
 from vke_jax.filters.models.linear_stochastic import LinearStochasticModel
-from vke_jax.io.files import save_filter_params, write_csv
+from vke_jax.io import save_filter_params, write_csv
 from vke_jax.workflows.logs import estimate, log_initial_state, output_columns
 
 HELD_DELTA_ROWS = (100, 900, 1700)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from vke_jax.cli import main
-from vke_jax.io.files import load_filter_params
+from vke_jax.io import load_filter_params
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ import csv
 import numpy as np
 import pytest
 
-from vke_jax.io.files import write_csv
+from vke_jax.io import write_csv
 from vke_jax.workflows.logs import (
     MIN_ROWS,
     estimate,

@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from vke_jax.estimators.thesis import truth_of
+from vke_jax.estimators import truth_of
 from vke_jax.evaluation.metrics import rmse, window_mask
 from vke_jax.filters.continuous import ContinuousOptions
 from vke_jax.workflows.reproduction import (
@@ -147,7 +147,7 @@ def test_step_statistics_need_continuous_mode(small):
 
 def test_default_nd_starts_from_the_thesis_prior():
     # The robust start is the bounds, the split and the noise model, not a smaller P0.
-    from vke_jax.estimators.thesis import DEFAULT_ND_OPTIONS, DEFAULT_ND_SUSPENSION_P0
+    from vke_jax.estimators import DEFAULT_ND_OPTIONS, DEFAULT_ND_SUSPENSION_P0
     from vke_jax.filters.models.nonlinear_deterministic import nd_initial_state
 
     _, P0 = nd_initial_state(0.5, suspension_P0=DEFAULT_ND_SUSPENSION_P0)

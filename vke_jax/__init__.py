@@ -8,11 +8,18 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+from ._constants import ESTIMATE_NAMES, WINDOW  # noqa: E402
 from .compilation_cache import enable_compilation_cache  # noqa: E402
-from .estimators.thesis import (  # noqa: E402
+from .estimators import (  # noqa: E402
     DEFAULT_ND_OPTIONS,
-    ESTIMATE_NAMES,
+    AbstractEstimator,
+    EstimatorRun,
+    FilterEstimator,
+    KinematicEstimator,
     default_nd_model,
+    estimator_names,
+    get_estimator,
+    register_estimator,
     run_kinematic,
     run_ls,
     run_nd,
@@ -73,6 +80,14 @@ __version__ = "0.1.0"
 
 __all__ = [
     "AbstractDesignModel",
+    "AbstractEstimator",
+    "EstimatorRun",
+    "FilterEstimator",
+    "KinematicEstimator",
+    "WINDOW",
+    "estimator_names",
+    "get_estimator",
+    "register_estimator",
     "AbstractManeuver",
     "BurckhardtParams",
     "DEFAULT_ND_OPTIONS",

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from vke_jax.estimators.thesis import CONTINUOUS_ND_SUSPENSION_P0, default_nd_model
+from vke_jax.estimators import CONTINUOUS_ND_SUSPENSION_P0, default_nd_model
 from vke_jax.filters.continuous import (
     ContinuousSolveError,
     _error_norm,

@@ -11,7 +11,7 @@ import pytest
 from helpers import tree_allclose
 
 from vke_jax import BurckhardtParams, ThesisManeuver, VehicleParams, simulate
-from vke_jax.estimators.thesis import (
+from vke_jax.estimators import (
     DEFAULT_ND_OPTIONS,
     DEFAULT_ND_SUSPENSION_P0,
     default_nd_model,

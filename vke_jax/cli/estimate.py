@@ -4,7 +4,7 @@ import argparse
 import os
 import time
 
-from ..io.files import ensure_writable_file, load_filter_params
+from ..io import ensure_writable_file, load_filter_params
 from ..workflows.logs import (
     DEFAULT_CHUNK,
     default_output_path,

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from ..io.files import ensure_writable_dir, write_json
+from ..io import ensure_writable_dir, write_json
 from ..vehicle.maneuvers import MANEUVERS
 from ._args import parse_offsets
 
@@ -113,7 +113,7 @@ def _batch(args):
 
 def write_runs_csv(path: str, result) -> None:
     """One row per run and estimator: run, e, seed, vx0, estimator, rmse_*, ..., diverged."""
-    from ..estimators.thesis import ESTIMATE_NAMES
+    from .._constants import ESTIMATE_NAMES
 
     columns = ["run", "e", "seed", "vx0", "estimator", *[f"rmse_{q}" for q in ESTIMATE_NAMES],
                "nees_mean", "nis_mean", "lam_rmse", "lam_recovery_time", "diverged_time",
@@ -146,7 +146,7 @@ def write_figures(result, out: str) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..estimators.thesis import ESTIMATE_NAMES
+    from .._constants import ESTIMATE_NAMES
     from ..evaluation.consistency import chi2_bounds
     from ..workflows.montecarlo import NEES_DOF, NIS_DOF
 

@@ -4,9 +4,9 @@ import argparse
 import os
 import time
 
-from ..estimators.thesis import truth_of
+from ..estimators import truth_of
 from ..filters.continuous import FORMS, ContinuousOptions
-from ..io.files import ensure_writable_dir, load_filter_params, write_json
+from ..io import ensure_writable_dir, load_filter_params, write_json
 from ..workflows.reproduction import (
     MODES,
     THESIS_OFFSETS,

@@ -5,7 +5,7 @@ import argparse
 import jax
 import numpy as np
 
-from ..io.files import ensure_writable_file, write_csv
+from ..io import ensure_writable_file, write_csv
 from ..vehicle.maneuvers import MANEUVERS
 from ..vehicle.params import BurckhardtParams, VehicleParams
 from ..vehicle.plant import simulate

@@ -10,10 +10,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..estimators.thesis import ESTIMATE_NAMES, default_nd_model, run_ls, run_nd, truth_of
+from .._constants import ESTIMATE_NAMES
+from ..estimators import default_nd_model, run_ls, run_nd, truth_of
 from ..evaluation.metrics import friction_curve_error, rmse, window_mask
 from ..filters.models.linear_stochastic import LinearStochasticModel
-from ..io.files import ensure_writable_dir, save_filter_params, write_json
+from ..io import ensure_writable_dir, save_filter_params, write_json
 from ..vehicle.maneuvers import ThesisManeuver
 from ..vehicle.params import BurckhardtParams, VehicleParams
 from ..vehicle.plant import simulate

@@ -1,1 +1,20 @@
-"""."""
+"""File I/O on top of the core: output paths, CSV/JSON tables, parameter files.
+
+Nothing in the core (vehicle, filters, estimators, evaluation, workflows' computations)
+imports this package; the CLI and the workflows' file-level entry points do.
+"""
+
+from .files import ensure_writable_dir, ensure_writable_file
+from .params import load_filter_params, save_filter_params
+from .tables import format_cell, write_csv, write_json, write_rows
+
+__all__ = [
+    "ensure_writable_dir",
+    "ensure_writable_file",
+    "format_cell",
+    "load_filter_params",
+    "save_filter_params",
+    "write_csv",
+    "write_json",
+    "write_rows",
+]

@@ -8,7 +8,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ..estimators.thesis import ESTIMATE_NAMES  # noqa: E402
+from .._constants import ESTIMATE_NAMES  # noqa: E402
 from ..evaluation.metrics import normalised_friction_curve  # noqa: E402
 
 UNITS = {"vx": "m/s", "vy": "m/s", "r": "rad/s", "Fxf": "N", "Fyf": "N", "Fxr": "N", "Fyr": "N"}

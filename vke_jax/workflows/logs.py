@@ -43,7 +43,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ..estimators.thesis import DEFAULT_ND_OPTIONS, default_nd_model
+from ..estimators import DEFAULT_ND_OPTIONS, default_nd_model
 from ..filters.ekf import FilterOptions, run_filter
 from ..filters.models.kinematic import kinematic_estimate
 from ..filters.models.linear_stochastic import THESIS_P0, LinearStochasticModel

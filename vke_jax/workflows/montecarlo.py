@@ -61,10 +61,10 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from .._checks import as_covariance
+from .._constants import ESTIMATE_NAMES
 from .._types import ArrayLike, PRNGKeyArray, RealLike
-from ..estimators.thesis import (
+from ..estimators import (
     DEFAULT_ND_OPTIONS,
-    ESTIMATE_NAMES,
     default_nd_model,
     run_kinematic,
     run_ls,

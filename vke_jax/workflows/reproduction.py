@@ -16,11 +16,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._constants import ESTIMATE_NAMES
 from .._types import Array, Float
-from ..estimators.thesis import (
+from ..estimators import (
     CONTINUOUS_ND_SUSPENSION_P0,
     DEFAULT_ND_OPTIONS,
-    ESTIMATE_NAMES,
     THESIS_ND_OPTIONS,
     default_nd_model,
     run_kinematic,

@@ -39,8 +39,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._constants import ESTIMATE_NAMES
 from .._types import Array, Float
-from ..estimators.thesis import ESTIMATE_NAMES, run_ls, run_nd, truth_of
+from ..estimators import run_ls, run_nd, truth_of
 from ..evaluation.metrics import window_mask
 from ..filters.ekf import FilterOptions
 from ..vehicle.plant import Trajectory

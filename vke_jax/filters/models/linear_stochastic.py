@@ -19,7 +19,8 @@ from ..._checks import as_covariance
 from ..._types import Array, Float, ScalarLike
 from ...vehicle.body import planar_accelerations, wheel_accelerations
 from ...vehicle.params import DEFAULT_R0, VehicleParams
-from ..ekf import AbstractDesignModel
+from ..ekf import AbstractDesignModel, select_signals
+from ._record import sensor_record
 
 LS_STATE_NAMES = (
     "vx", "vy", "r", "omega_f", "omega_r",
@@ -27,7 +28,7 @@ LS_STATE_NAMES = (
     "Fxr", "Fxr_d", "Fxr_dd", "Fyr", "Fyr_d", "Fyr_dd",
 )  # fmt: skip
 FORCE_INDEX = (5, 8, 11, 14)
-ESTIMATE_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr")
+LS_OUTPUT_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr")
 THESIS_Q0 = 0.1
 THESIS_P0 = 1e6
 
@@ -65,12 +66,16 @@ class LinearStochasticModel(AbstractDesignModel):
         return LS_STATE_NAMES
 
     @property
+    def input_names(self):
+        return ("delta", "Tb")
+
+    @property
     def measurement_names(self):
         return ("r", "omega_f", "omega_r", "ax", "ay")
 
     @property
     def output_names(self):
-        return ESTIMATE_NAMES
+        return LS_OUTPUT_NAMES
 
     def _forces(self, x):
         return tuple(x[i] for i in FORCE_INDEX)
@@ -118,7 +123,7 @@ class LinearStochasticModel(AbstractDesignModel):
                 "the LS filter needs the brake torque Tb as an input (thesis eq (9)); "
                 "without a torque signal use the ND filter."
             )
-        return jnp.stack([jnp.asarray(delta, float), jnp.asarray(Tb, float)], -1), jnp.asarray(z)
+        return select_signals(self, sensor_record(delta, Tb, z))
 
 
 def ls_initial_state(

@@ -25,10 +25,11 @@ from ...vehicle.body import (
 )
 from ...vehicle.params import DEFAULT_R0, BurckhardtParams, VehicleParams
 from ...vehicle.tire import tire_forces
-from ..ekf import AbstractDesignModel
+from ..ekf import AbstractDesignModel, select_signals
+from ._record import sensor_record
 
 ND_STATE_NAMES = ("vx", "vy", "r", "z_s", "z_s_dot", "theta", "theta_dot", "lam")
-ESTIMATE_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr", "lam")
+ND_OUTPUT_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr", "lam")
 ND_MEASURED = (0, 3, 4)  # rows r, ax, ay of the 5-sensor vector z
 THESIS_P0 = 1e6
 THESIS_LAMBDA0 = 1.1
@@ -88,12 +89,16 @@ class NonlinearDeterministicModel(AbstractDesignModel):
         return ND_STATE_NAMES
 
     @property
+    def input_names(self):
+        return ("delta", "omega_f", "omega_r")
+
+    @property
     def measurement_names(self):
         return ("r", "ax", "ay")
 
     @property
     def output_names(self):
-        return ESTIMATE_NAMES
+        return ND_OUTPUT_NAMES
 
     def _terms(self, x, u):
         vx, vy, r, zs, zs_dot, theta, theta_dot, lam = x
@@ -165,9 +170,7 @@ class NonlinearDeterministicModel(AbstractDesignModel):
     ) -> tuple[Float[Array, "T 3"], Float[Array, "T 3"]]:
         """Filter inputs u2 = [delta, omega_f_meas, omega_r_meas] and measurements
         [r, ax, ay] from the 5-sensor record z; Tb is not used."""
-        z = jnp.asarray(z, float)
-        u = jnp.stack([jnp.asarray(delta, float), z[:, 1], z[:, 2]], -1)
-        return u, z[:, jnp.array(ND_MEASURED)]
+        return select_signals(self, sensor_record(delta, None, z))
 
 
 def nd_initial_state(

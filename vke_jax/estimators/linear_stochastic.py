@@ -1,0 +1,36 @@
+"""The thesis' linear stochastic (LS) EKF as an estimator: 17 states, forces as random walks."""
+
+from .._types import Array, Float, ScalarLike
+from ..filters.continuous import ContinuousOptions
+from ..filters.ekf import FilterOptions
+from ..filters.models.linear_stochastic import LinearStochasticModel
+from ..vehicle.plant import Trajectory
+from ._base import EstimatorRun, FilterEstimator
+
+LS = FilterEstimator(name="ls", label="LS EKF", color="tab:orange",
+                     model=LinearStochasticModel(), options=FilterOptions())  # fmt: skip
+
+
+def run_ls(
+    traj: Trajectory,
+    z: Float[Array, "T 5"],
+    e: ScalarLike,
+    *,
+    model: LinearStochasticModel | None = None,
+    options: FilterOptions | None = None,
+    continuous: ContinuousOptions | None = None,
+) -> EstimatorRun:
+    """The LS filter from the thesis prior with offset e (eq (66)) on sensor record z.
+
+    Args:
+        traj: the true trajectory (T samples; its inputs and initial state are used).
+        z: (T, 5) sensor record [r, omega_f, omega_r, ax, ay].
+        e: initial offset [m/s, m/s, rad/s] of vx, vy, r.
+        model: the design model (default: the thesis LS model).
+        options: continuous-discrete `run_filter` options.
+        continuous: run the continuous-time (Kalman-Bucy) mode with these solver settings
+            instead (`options` is then unused); `solve_stats` is filled.
+    """
+    est = LS.replace(model=LS.model if model is None else model,
+                     options=LS.options if options is None else options)  # fmt: skip
+    return est.run_record(traj, z, e, continuous=continuous)

@@ -1,0 +1,9 @@
+"""The ND EKF with static load transfer (the thesis' Chapter V future work): 4 states."""
+
+from ..filters.models.nd_static import NDStaticModel
+from ._base import FilterEstimator
+from .nonlinear_deterministic import DEFAULT_ND_OPTIONS, DEFAULT_ND_Q_LAMBDA
+
+ND_STATIC = FilterEstimator(name="nd_static", label="ND EKF, static load transfer",
+                            color="tab:purple", model=NDStaticModel(q_lambda=DEFAULT_ND_Q_LAMBDA),
+                            options=DEFAULT_ND_OPTIONS)  # fmt: skip

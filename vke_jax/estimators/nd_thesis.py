@@ -1,0 +1,9 @@
+"""The ND EKF exactly as the thesis' equations read: one plain update per sample, Q = 0,
+exact wheel-speed inputs, no state bounds (it diverges in most runs from P0 = 1e6)."""
+
+from ._base import FilterEstimator
+from .nonlinear_deterministic import THESIS_ND_OPTIONS, thesis_nd_model
+
+ND_THESIS = FilterEstimator(name="nd_thesis", label="ND EKF (thesis: plain, Q=0)",
+                            color="tab:gray", model=thesis_nd_model(),
+                            options=THESIS_ND_OPTIONS)  # fmt: skip

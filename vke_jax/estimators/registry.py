@@ -1,0 +1,94 @@
+"""The estimator registry: the names the CLI, the parameter files and the results use.
+
+`get_estimator(name)` gives the registered estimator, `register_estimator(est)` adds one
+(under `est.name`), `estimator_names()` lists them in registration order. The package
+registers the thesis' four (`kinematic`, `ls`, `nd`, `nd_thesis`) and `nd_static`, the ND
+filter with static load transfer.
+
+Example:
+    >>> from vke_jax import estimator_names, get_estimator
+    >>> estimator_names()[:4]
+    ('kinematic', 'ls', 'nd', 'nd_thesis')
+    >>> get_estimator("nd").label
+    'ND EKF'
+"""
+
+from ._base import AbstractEstimator
+from .kinematic import KINEMATIC
+from .linear_stochastic import LS
+from .nd_static import ND_STATIC
+from .nd_thesis import ND_THESIS
+from .nonlinear_deterministic import ND
+
+_REGISTRY: dict[str, AbstractEstimator] = {}
+
+
+def register_estimator(estimator: AbstractEstimator, *, replace: bool = False) -> AbstractEstimator:
+    """Register `estimator` under its `name`; returns it.
+
+    Args:
+        estimator: any `AbstractEstimator`.
+        replace: allow replacing an estimator registered under the same name.
+
+    Raises:
+        ValueError: not an estimator, an empty or comma-containing name, or a name already
+            registered (without `replace`).
+    """
+    if not isinstance(estimator, AbstractEstimator):
+        raise ValueError(
+            f"register_estimator needs an AbstractEstimator, got {type(estimator).__name__}."
+        )
+    name = estimator.name
+    if not (isinstance(name, str) and name.strip() and "," not in name and name == name.strip()):
+        raise ValueError(
+            f"an estimator name must be a non-empty word without commas, got {name!r}."
+        )
+    if name in _REGISTRY and not replace and _REGISTRY[name] is not estimator:
+        raise ValueError(
+            f"an estimator named {name!r} is registered already; give yours another name "
+            "(estimator.replace(name=...)) or pass replace=True."
+        )
+    _REGISTRY[name] = estimator
+    return estimator
+
+
+def get_estimator(name: str | AbstractEstimator) -> AbstractEstimator:
+    """The registered estimator called `name` (an estimator object is returned as it is).
+
+    Raises:
+        ValueError: naming the unknown estimator and the registered ones.
+    """
+    if isinstance(name, AbstractEstimator):
+        return name
+    try:
+        return _REGISTRY[name]
+    except (KeyError, TypeError):
+        raise ValueError(
+            f"unknown estimator {name!r}; registered: {', '.join(_REGISTRY)}."
+        ) from None
+
+
+def get_estimators(names) -> tuple[AbstractEstimator, ...]:
+    """`get_estimator` of each entry of a sequence (names or estimators).
+
+    Raises:
+        ValueError: an empty sequence, an unknown name, or a name given twice.
+    """
+    if isinstance(names, str | AbstractEstimator):
+        names = (names,)
+    estimators = tuple(get_estimator(n) for n in names)
+    if not estimators:
+        raise ValueError(f"give at least one estimator from {list(_REGISTRY)}.")
+    seen = [e.name for e in estimators]
+    if len(set(seen)) != len(seen):
+        raise ValueError(f"estimators must not repeat, got {seen}.")
+    return estimators
+
+
+def estimator_names() -> tuple[str, ...]:
+    """The registered names, in registration order."""
+    return tuple(_REGISTRY)
+
+
+for _estimator in (KINEMATIC, LS, ND, ND_THESIS, ND_STATIC):
+    register_estimator(_estimator)

@@ -1,0 +1,158 @@
+"""The ND design model with static load transfer: 4 states, no suspension (thesis ch. V).
+
+The future work of the thesis' Chapter V: "use an approximate theory of static analysis to
+calculate the normal forces ... we suppose no vertical motion using a balance of moments ...
+we are not going to calculate the suspension states zs, zs_dot, theta and theta_dot, for
+this reason, the algorithm is going to be faster."
+
+State x = [vx, vy, r, lambda] [m/s, m/s, rad/s, -]; inputs, measurements, noise and tire
+law as the 8-state ND model (`nonlinear_deterministic`). The normal loads are those of the
+suspension at rest under the current tire forces: with zs_ddot = theta_ddot = 0 and the rates
+zero, eqs (6)-(7) give Sf + Sr = 0 and M - Lf Sf + Lr Sr = 0 (M the tire forces' pitching
+moment of eq (7), with the plant's sign convention), so Sf = -Sr = M / (Lf + Lr), and eqs
+(13)-(14) give the loads. M depends on the forces, which depend on the loads: the balance is
+solved by `LOAD_ITERATIONS` fixed-point steps from the static loads (each step shrinks the
+error by about (h + Rw) mu dF/dFz / L ~ 0.1, so two leave ~1% of the ~10% transfer).
+The physics is the plant's own (`vehicle.body`, `vehicle.tire`).
+"""
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..._checks import as_covariance
+from ..._types import ScalarLike
+from ...vehicle.body import heave_pitch_accelerations, normal_loads, planar_accelerations
+from ...vehicle.params import DEFAULT_R0, BurckhardtParams, VehicleParams
+from ...vehicle.tire import tire_forces
+from ..ekf import AbstractDesignModel
+from .nonlinear_deterministic import ND_BOUNDS, ND_MEASURED
+
+ND_STATIC_STATE_NAMES = ("vx", "vy", "r", "lam")
+ND_STATIC_OUTPUT_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr", "lam")
+LOAD_ITERATIONS = 2
+
+
+def static_forces(vx, vy, r, omega_f, omega_r, delta, lam, vehicle, tire, iterations):
+    """Tire forces (Fxf, Fyf, Fxr, Fyr) [N] at the normal loads of the static pitch balance.
+
+    Args:
+        vx, vy [m/s], r [rad/s], omega_f, omega_r [rad/s], delta [rad], lam [-]: as
+            `tire_forces`. iterations: fixed-point steps of the load balance (0: static
+            loads without transfer).
+    """
+    p = vehicle
+    Fzf, Fzr = normal_loads(0.0, 0.0, p)
+    for _ in range(iterations + 1):
+        forces = tire_forces(vx, vy, r, omega_f, omega_r, delta, Fzf, Fzr, lam, p, tire)
+        # eq (7) at rest with no suspension force: Ip theta_ddot is the tire moment M.
+        _, theta_ddot = heave_pitch_accelerations(0.0, 0.0, delta, forces, p)
+        Sf = theta_ddot * p.Ip / (p.Lf + p.Lr)
+        Fzf, Fzr = normal_loads(Sf, -Sf, p)
+    return forces
+
+
+class NDStaticModel(AbstractDesignModel):
+    """The ND design model with static load transfer (4 states) and optional process noise.
+
+    Attributes:
+        vehicle, tire: the parameters the filter believes (default: the true ones).
+        Q: (4, 4) process-noise spectral density. R: (3, 3) covariance of [r, ax, ay].
+        wheel_speed_noise: (2, 2) covariance of the measured wheel speeds, or None.
+        load_iterations: fixed-point steps of the load balance (static).
+
+    Args:
+        q_lambda: shortcut for Q[3, 3], the random-walk intensity of lambda [1/s].
+
+    Example:
+        >>> model = NDStaticModel(q_lambda=0.01)
+        >>> model.state_names
+        ('vx', 'vy', 'r', 'lam')
+    """
+
+    vehicle: VehicleParams
+    tire: BurckhardtParams
+    Q: jnp.ndarray
+    R: jnp.ndarray
+    wheel_speed_noise: jnp.ndarray | None
+    load_iterations: int
+
+    def __init__(
+        self,
+        vehicle: VehicleParams | None = None,
+        tire: BurckhardtParams | None = None,
+        *,
+        Q=0.0,
+        q_lambda: ScalarLike | None = None,
+        R=tuple(DEFAULT_R0[i] for i in ND_MEASURED),
+        wheel_speed_noise=DEFAULT_R0[1:3],
+        load_iterations: int = LOAD_ITERATIONS,
+    ):
+        self.vehicle = VehicleParams() if vehicle is None else vehicle
+        self.tire = BurckhardtParams() if tire is None else tire
+        Q = jnp.asarray(Q, float)
+        Q = Q * jnp.eye(4) if Q.ndim == 0 else as_covariance(Q, 4, "Q", definite=False)
+        if q_lambda is not None:
+            Q = Q.at[3, 3].set(q_lambda)
+        self.Q = as_covariance(Q, 4, "Q", definite=False)
+        self.R = as_covariance(R, 3, "R")
+        self.wheel_speed_noise = (
+            None
+            if wheel_speed_noise is None
+            else as_covariance(wheel_speed_noise, 2, "wheel_speed_noise", definite=False)
+        )
+        if not (isinstance(load_iterations, int) and load_iterations >= 0):
+            raise ValueError(f"load_iterations must be an int >= 0, got {load_iterations!r}.")
+        self.load_iterations = load_iterations
+
+    @property
+    def state_names(self):
+        return ND_STATIC_STATE_NAMES
+
+    @property
+    def input_names(self):
+        return ("delta", "omega_f", "omega_r")
+
+    @property
+    def measurement_names(self):
+        return ("r", "ax", "ay")
+
+    @property
+    def output_names(self):
+        return ND_STATIC_OUTPUT_NAMES
+
+    def _forces(self, x, u):
+        return static_forces(x[0], x[1], x[2], u[1], u[2], u[0], x[3], self.vehicle, self.tire,
+                             self.load_iterations)  # fmt: skip
+
+    def dynamics(self, x, u):
+        vx_dot, vy_dot, r_dot, _, _ = planar_accelerations(
+            x[0], x[1], x[2], u[0], self._forces(x, u), self.vehicle
+        )
+        return jnp.stack([vx_dot, vy_dot, r_dot, jnp.zeros_like(x[3])])
+
+    def measurement(self, x, u):
+        _, _, _, ax, ay = planar_accelerations(
+            x[0], x[1], x[2], u[0], self._forces(x, u), self.vehicle
+        )
+        return jnp.stack([x[2], ax, ay])
+
+    def process_noise(self):
+        return self.Q
+
+    def measurement_noise(self):
+        return self.R
+
+    def input_noise(self):
+        if self.wheel_speed_noise is None:
+            return None
+        return jnp.zeros((3, 3)).at[1:, 1:].set(self.wheel_speed_noise)
+
+    def outputs(self, x, u):
+        return jnp.stack([x[0], x[1], x[2], *self._forces(x, u), x[3]])
+
+    def is_plausible(self, x):
+        return (x[0] > 0.0) & (x[0] < 1e3) & (jnp.abs(x[1]) < 1e3) & (jnp.abs(x[3]) < 100.0)
+
+    def state_bounds(self):
+        lo, hi = ND_BOUNDS["lam"]
+        return np.array([-np.inf] * 3 + [lo]), np.array([np.inf] * 3 + [hi])
