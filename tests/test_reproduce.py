@@ -7,12 +7,11 @@ import jax
 import numpy as np
 import pytest
 
-from vke_jax.estimators import truth_of
+from vke_jax.estimators import get_estimator, truth_of
 from vke_jax.evaluation.metrics import rmse, window_mask
 from vke_jax.filters.continuous import ContinuousOptions
 from vke_jax.workflows.reproduction import (
-    ESTIMATORS,
-    REPORTED,
+    THESIS_ESTIMATORS,
     THESIS_OFFSETS,
     WINDOW,
     reproduce,
@@ -70,11 +69,11 @@ def test_kinematic_is_wrong_once_the_wheels_slip(rows16):
 def test_summary_contract(rep16):
     rows = summarize(rep16)
     assert [(r["estimator"], r["e"]) for r in rows] == [
-        (name, e) for name in ESTIMATORS for e in THESIS_OFFSETS
+        (name, e) for name in THESIS_ESTIMATORS for e in THESIS_OFFSETS
     ]
     for row in rows:
         assert set(row) == {"estimator", "e", "rmse", "rmse_std", "diverged", "runs"}
-        assert set(row["rmse"]) == set(REPORTED[row["estimator"]])
+        assert set(row["rmse"]) == set(get_estimator(row["estimator"]).reported)
         assert set(row["rmse_std"]) == set(row["rmse"])
         assert isinstance(row["diverged"], int) and 0 <= row["diverged"] <= row["runs"] == 16
         if row["diverged"] < row["runs"]:
@@ -85,7 +84,7 @@ def test_summary_contract(rep16):
 def test_shapes(rep16):
     T = rep16.traj.ts.shape[0]
     assert T == 3001
-    for name in ESTIMATORS:
+    for name in THESIS_ESTIMATORS:
         assert rep16.estimate[name].shape == (4, 16, T, 7)
         assert rep16.std[name].shape == (4, 16, T, 7)
         assert rep16.lam[name].shape == (4, 16, T)
@@ -100,7 +99,7 @@ def test_deterministic_and_not_recompiled(small, caplog):
     assert any("<lambda>" in m for m in messages), messages
     assert not [m for m in messages if "_program" in m], messages
     for field in ("estimate", "std", "lam", "diverged"):
-        for name in ESTIMATORS:
+        for name in THESIS_ESTIMATORS:
             a, b = np.asarray(getattr(small, field)[name]), np.asarray(getattr(again, field)[name])
             assert np.array_equal(a, b, equal_nan=True), (field, name)
     assert summarize(small) == summarize(again)

@@ -12,3 +12,11 @@ def parse_offsets(text: str) -> tuple[float, ...]:
     if not values:
         raise argparse.ArgumentTypeError("give at least one offset")
     return values
+
+
+def parse_names(text: str) -> tuple[str, ...]:
+    """Parse a comma-separated list of names, e.g. "nd,ls" (blanks dropped)."""
+    values = tuple(v.strip() for v in text.split(",") if v.strip())
+    if not values:
+        raise argparse.ArgumentTypeError("give at least one name")
+    return values

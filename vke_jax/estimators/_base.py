@@ -110,6 +110,11 @@ class AbstractEstimator(eqx.Module):
     model: eqx.AbstractVar[AbstractDesignModel | None]
 
     @property
+    def description(self) -> str:
+        """One sentence on what the estimator is (reports); empty by default."""
+        return ""
+
+    @property
     def input_names(self) -> tuple[str, ...]:
         """The signals among `signal_names` that are inputs (held when a log's cell is
         empty); the others are measurements (skipped when missing)."""
@@ -210,6 +215,7 @@ class FilterEstimator(AbstractEstimator):
     Attributes:
         name, label, color: registry key, legend text, matplotlib colour (static).
         model: the design model (`AbstractDesignModel`).
+        description: one sentence for reports (static).
         options: `run_filter` options.
         lam0: prior lambda of the thesis start [-] (eq (69): 1.1).
         P0: prior variance of the thesis start (thesis 1e6) [SI units squared].
@@ -217,6 +223,8 @@ class FilterEstimator(AbstractEstimator):
             theta_dot in the thesis start (None: `P0`).
         continuous_suspension_P0: the same in continuous mode, which has no discrete update
             to apply state bounds after (None: `P0`).
+        thesis_filter: which of the thesis' two filters ("ls", "nd") this is a version of,
+            for comparisons with the thesis' own numbers (its Table 3); None: neither.
 
     Example:
         >>> from vke_jax import default_nd_model, get_estimator
@@ -235,6 +243,8 @@ class FilterEstimator(AbstractEstimator):
     P0: float = THESIS_P0
     suspension_P0: float | None = None
     continuous_suspension_P0: float | None = None
+    thesis_filter: str | None = eqx.field(static=True, default=None)
+    description: str = eqx.field(static=True, default="")
 
     @property
     def signal_names(self):

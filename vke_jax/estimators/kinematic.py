@@ -23,6 +23,7 @@ class KinematicEstimator(AbstractEstimator):
     name: str = eqx.field(static=True, default="kinematic")
     label: str = eqx.field(static=True, default="kinematic")
     color: str = eqx.field(static=True, default="tab:green")
+    description: str = eqx.field(static=True, default="eq 43")
     vehicle: VehicleParams | None = None
     model: None = None
 

@@ -8,7 +8,9 @@ from ..vehicle.plant import Trajectory
 from ._base import EstimatorRun, FilterEstimator
 
 LS = FilterEstimator(name="ls", label="LS EKF", color="tab:orange",
-                     model=LinearStochasticModel(), options=FilterOptions())  # fmt: skip
+                     model=LinearStochasticModel(), options=FilterOptions(),
+                     thesis_filter="ls",
+                     description="17-state LS EKF, thesis Q0 = 0.1 I, P0 = 1e6 I")  # fmt: skip
 
 
 def run_ls(

@@ -4,6 +4,11 @@ exact wheel-speed inputs, no state bounds (it diverges in most runs from P0 = 1e
 from ._base import FilterEstimator
 from .nonlinear_deterministic import THESIS_ND_OPTIONS, thesis_nd_model
 
+DESCRIPTION = (
+    "the ND EKF with one plain update per sample, Q = 0 and no bounds, as the "
+    "thesis' equations read"
+)
 ND_THESIS = FilterEstimator(name="nd_thesis", label="ND EKF (thesis: plain, Q=0)",
                             color="tab:gray", model=thesis_nd_model(),
-                            options=THESIS_ND_OPTIONS)  # fmt: skip
+                            options=THESIS_ND_OPTIONS, thesis_filter="nd",
+                            description=DESCRIPTION)  # fmt: skip

@@ -49,10 +49,17 @@ def thesis_nd_model(**kwargs) -> NonlinearDeterministicModel:
     return NonlinearDeterministicModel(**kwargs)
 
 
+DESCRIPTION = (
+    "8-state ND EKF, thesis x0 and P0 = 1e6 I with the robust start: split first updates, the "
+    "suspension states' and lambda's physical bounds applied by PDF truncation, wheel-speed "
+    "noise in the innovation covariance, lambda random walk; in continuous mode the bounds "
+    "become a prior variance of 1 on the suspension states"
+)
 ND = FilterEstimator(
     name="nd", label="ND EKF", color="tab:blue", model=default_nd_model(),
     options=DEFAULT_ND_OPTIONS, suspension_P0=DEFAULT_ND_SUSPENSION_P0,
-    continuous_suspension_P0=CONTINUOUS_ND_SUSPENSION_P0,
+    continuous_suspension_P0=CONTINUOUS_ND_SUSPENSION_P0, thesis_filter="nd",
+    description=DESCRIPTION,
 )  # fmt: skip
 
 

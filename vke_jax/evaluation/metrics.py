@@ -1,6 +1,7 @@
 """Error metrics of estimates against the simulator's truth."""
 
 import jax.numpy as jnp
+import numpy as np
 
 from .._types import Array, Bool, Float
 from ..vehicle.tire import burckhardt_mu
@@ -25,6 +26,29 @@ def rmse(
     """
     w = mask.astype(estimate.dtype)[:, None]
     return jnp.sqrt(jnp.sum(w * (estimate - truth) ** 2, axis=0) / jnp.sum(w))
+
+
+def stats_over_runs(values: np.ndarray, ok: np.ndarray | None = None) -> dict:
+    """Mean, standard deviation and 95th percentile of a per-run metric over the good runs.
+
+    A host-side (NumPy) reduction of per-run numbers such as an RMSE, for summaries: the
+    runs that diverged are left out by `ok`.
+
+    Args:
+        values: (N,) one number per run, in the metric's own units.
+        ok: (N,) bool, the runs to include (e.g. ~diverged); None for all.
+
+    Returns:
+        {"mean", "std", "p95"}: floats in the metric's units, each None when no run is
+        included. "std" is the population standard deviation (ddof 0).
+    """
+    v = np.asarray(values, float)
+    if ok is not None:
+        v = v[np.asarray(ok, bool)]
+    if v.size == 0:
+        return {"mean": None, "std": None, "p95": None}
+    return {"mean": float(np.mean(v)), "std": float(np.std(v)),
+            "p95": float(np.percentile(v, 95))}  # fmt: skip
 
 
 def normalised_friction_curve(s: Float[Array, " n"], tire) -> Float[Array, " n"]:

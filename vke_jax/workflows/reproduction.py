@@ -10,49 +10,49 @@ default, `run_filter`) and "continuous" (the thesis' Kalman-Bucy form,
 """
 
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._constants import ESTIMATE_NAMES
+from .._constants import ESTIMATE_NAMES, WINDOW
 from .._types import Array, Float
-from ..estimators import (
-    CONTINUOUS_ND_SUSPENSION_P0,
-    DEFAULT_ND_OPTIONS,
-    THESIS_ND_OPTIONS,
-    default_nd_model,
-    run_kinematic,
-    run_ls,
-    run_nd,
-    thesis_nd_model,
-    truth_of,
-)
-from ..evaluation.metrics import rmse, window_mask
-from ..filters.continuous import ContinuousOptions, solve_failures, summarize_stats
-from ..filters.models.linear_stochastic import LinearStochasticModel
+from ..estimators import AbstractEstimator, get_estimators, truth_of
+from ..evaluation.metrics import rmse, stats_over_runs, window_mask
+from ..filters.continuous import ContinuousOptions, ContinuousStats, solve_failures, summarize_stats
 from ..vehicle.maneuvers import ThesisManeuver
 from ..vehicle.params import BurckhardtParams, VehicleParams
 from ..vehicle.plant import Trajectory, simulate
 from ..vehicle.sensors import sample_sensors
 
-ESTIMATORS = ("kinematic", "ls", "nd", "nd_thesis")
-# Quantities each estimator reports (the kinematic one has only vx, vy).
-REPORTED = {
-    "kinematic": ("vx", "vy"),
-    "ls": ESTIMATE_NAMES,
-    "nd": ESTIMATE_NAMES,
-    "nd_thesis": ESTIMATE_NAMES,
-}
+# The estimators of the thesis' comparison, in the order of its tables (registry names).
+THESIS_ESTIMATORS = ("kinematic", "ls", "nd", "nd_thesis")
 THESIS_OFFSETS = (0.1, 0.3, 0.5, 1.0)
-WINDOW = (0.5, 3.0)
 MODES = ("continuous-discrete", "continuous")
-# The thesis' Table 3 (ode45 at RelTol = AbsTol = 8e-4): smallest and mean step [s].
+# The thesis' Table 3 (ode45 at RelTol = AbsTol = 8e-4): smallest and mean step [s] of its
+# two filters; an estimator's `thesis_filter` says which one it is a version of.
 THESIS_TABLE3 = {
     "ls": {"min_step": 5.02e-13, "mean_step": 6.66e-5},
     "nd": {"min_step": 1.91e-18, "mean_step": 3.20e-5},
 }
+
+
+class EstimatorRuns(NamedTuple):
+    """One estimator's results over offsets and seeds (E offsets, S seeds, T samples).
+
+    Attributes:
+        estimate, std: (E, S, T, 7) [vx, vy, r, Fxf, Fyf, Fxr, Fyr] and their std.
+        lam: (E, S, T) lambda estimates (NaN where none). diverged: (E, S) flags.
+        solve_stats: continuous mode: `ContinuousStats` with (E, S) leaves; else None.
+    """
+
+    estimate: Float[Array, "E S T 7"]
+    std: Float[Array, "E S T 7"]
+    lam: Float[Array, "E S T"]
+    diverged: Array
+    solve_stats: ContinuousStats | None
 
 
 class Reproduction(eqx.Module):
@@ -61,81 +61,106 @@ class Reproduction(eqx.Module):
     Attributes:
         traj: the true trajectory (T samples).
         offsets: (E,) initial offsets e. seeds: (S,) noise seeds.
-        estimate, std: {estimator: (E, S, T, 7)} [vx, vy, r, Fxf, Fyf, Fxr, Fyr] and std.
-        lam: {estimator: (E, S, T)} lambda estimates (NaN where none).
-        diverged: {estimator: (E, S)} divergence flags.
+        estimators: the estimators run, in order.
+        runs: {estimator name: `EstimatorRuns`}.
         mode: "continuous-discrete" or "continuous".
-        solve_stats: continuous mode: {"ls" | "nd" | "nd_thesis": ContinuousStats with
-            (E, S) leaves}; otherwise None.
     """
 
     traj: Trajectory
     offsets: Float[Array, " E"]
     seeds: Array
-    estimate: dict
-    std: dict
-    lam: dict
-    diverged: dict
+    estimators: tuple
+    runs: dict
     mode: str = eqx.field(static=True, default="continuous-discrete")
-    solve_stats: dict | None = None
+
+    @property
+    def estimate(self) -> dict:
+        """{estimator name: (E, S, T, 7) estimates}."""
+        return {est.name: self.runs[est.name].estimate for est in self.estimators}
+
+    @property
+    def std(self) -> dict:
+        """{estimator name: (E, S, T, 7) standard deviations}."""
+        return {est.name: self.runs[est.name].std for est in self.estimators}
+
+    @property
+    def lam(self) -> dict:
+        """{estimator name: (E, S, T) lambda estimates}."""
+        return {est.name: self.runs[est.name].lam for est in self.estimators}
+
+    @property
+    def diverged(self) -> dict:
+        """{estimator name: (E, S) divergence flags}."""
+        return {est.name: self.runs[est.name].diverged for est in self.estimators}
+
+    @property
+    def solve_stats(self) -> dict | None:
+        """Continuous mode: {estimator name: `ContinuousStats`} of the filters; else None."""
+        if self.mode != "continuous":
+            return None
+        runs = [self.runs[est.name] for est in self.estimators]
+        return {est.name: r.solve_stats for est, r in zip(self.estimators, runs, strict=True)
+                if r.solve_stats is not None}  # fmt: skip
 
 
-def _estimate_all(traj, e, key, ls_model, nd_model, nd_thesis, continuous):
+def _estimate_all(traj, e, key, estimators, continuous):
     z = sample_sensors(traj, key=key)
-    runs = {
-        "kinematic": run_kinematic(traj, z),
-        "ls": run_ls(traj, z, e, model=ls_model, continuous=continuous),
-        "nd": run_nd(traj, z, e, model=nd_model, options=DEFAULT_ND_OPTIONS,
-                     suspension_P0=None if continuous is None else CONTINUOUS_ND_SUSPENSION_P0,
-                     continuous=continuous),
-        "nd_thesis": run_nd(
-            traj, z, e, model=nd_thesis, options=THESIS_ND_OPTIONS, suspension_P0=None,
-            continuous=continuous,
-        ),
-    }  # fmt: skip
-    return {name: (r.estimate, r.std, r.lam, r.diverged, r.solve_stats) for name, r in runs.items()}
+    out = {}
+    for est in estimators:
+        run = est.run_record(traj, z, e, continuous=continuous)
+        out[est.name] = EstimatorRuns(run.estimate, run.std, run.lam, run.diverged,
+                                      run.solve_stats)  # fmt: skip
+    return out
 
 
-# Module-level, with the models as arguments: a second `reproduce` of the same sizes reuses
-# the compiled program (a jit of a closure made inside `reproduce` recompiled on every call).
+# Module-level, with the estimators as arguments: a second `reproduce` of the same sizes
+# reuses the compiled program (a jit of a closure made inside `reproduce` recompiled on
+# every call).
 @eqx.filter_jit
-def _program(traj, e, keys, ls_model, nd_model, nd_thesis, continuous):
-    per_seed = jax.vmap(_estimate_all, in_axes=(None, None, 0, None, None, None, None))
-    return jax.vmap(per_seed, in_axes=(None, 0, None, None, None, None, None))(
-        traj, e, keys, ls_model, nd_model, nd_thesis, continuous
+def _program(traj, e, keys, estimators, continuous):
+    per_seed = jax.vmap(_estimate_all, in_axes=(None, None, 0, None, None))
+    return jax.vmap(per_seed, in_axes=(None, 0, None, None, None))(
+        traj, e, keys, estimators, continuous
     )
 
 
 def reproduce(
     *,
+    estimators: Sequence[str | AbstractEstimator] = THESIS_ESTIMATORS,
     seeds: int = 8,
     offsets: Sequence[float] = THESIS_OFFSETS,
     rate: float = 1000.0,
     duration: float = 3.0,
-    ls_model: LinearStochasticModel | None = None,
-    nd_model=None,
     mode: str = "continuous-discrete",
     continuous: ContinuousOptions | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> Reproduction:
-    """Run the thesis manoeuvre and all estimators for every offset and `seeds` seeds.
+    """Run the thesis manoeuvre and the estimators for every offset and `seeds` seeds.
 
     Seed i draws its sensor noise from `jax.random.key(i)`, so results are deterministic.
 
     Args:
+        estimators: estimator objects or registry names (default: the thesis' four,
+            `THESIS_ESTIMATORS`); e.g. `get_estimator("ls").replace(model=tuned)` for a
+            tuned filter.
         seeds: number of noise seeds S (>= 1).
         offsets: initial offsets e [m/s, m/s, rad/s].
         rate: sensor rate [Hz]. duration: run length [s].
-        ls_model, nd_model: design models (defaults: thesis LS; robust default ND).
         mode: "continuous-discrete" (`run_filter`, the default) or "continuous" (the
-            Kalman-Bucy form; kinematic unchanged).
+            Kalman-Bucy form; estimators without a design model are unchanged).
         continuous: the continuous mode's solver settings (default `ContinuousOptions()`:
             Dopri5 at the thesis' 8e-4, information form).
         progress: called with a line of text at each stage.
 
     Returns:
         A `Reproduction`.
+
+    Example:
+        >>> rep = reproduce(estimators=("kinematic",), seeds=1, offsets=(0.5,), rate=100.0)
+        >>> rep.estimate["kinematic"].shape
+        (1, 1, 301, 7)
     """
+    estimators = get_estimators(estimators)
     if seeds < 1:
         raise ValueError(f"seeds must be >= 1, got {seeds}.")
     if len(offsets) == 0:
@@ -147,9 +172,6 @@ def reproduce(
     elif continuous is not None:
         raise ValueError("continuous options were given but mode is 'continuous-discrete'.")
     say = progress or (lambda _: None)
-    ls_model = LinearStochasticModel() if ls_model is None else ls_model
-    nd_model = default_nd_model() if nd_model is None else nd_model
-    nd_thesis = thesis_nd_model()
     say(f"simulating the thesis manoeuvre ({duration} s at {rate} Hz)")
     traj = simulate(VehicleParams(), BurckhardtParams(), ThesisManeuver(), rate=rate,
                     duration=duration)  # fmt: skip
@@ -157,21 +179,10 @@ def reproduce(
     keys = jax.vmap(jax.random.key)(jnp.arange(seeds))
 
     say(f"compiling and running {len(offsets)} offsets x {seeds} seeds x "
-        f"{len(ESTIMATORS)} estimators, {mode} mode (one program)")  # fmt: skip
-    out = jax.block_until_ready(_program(traj, e, keys, ls_model, nd_model, nd_thesis, continuous))
-    return Reproduction(
-        traj=traj,
-        offsets=e,
-        seeds=jnp.arange(seeds),
-        estimate={k: v[0] for k, v in out.items()},
-        std={k: v[1] for k, v in out.items()},
-        lam={k: v[2] for k, v in out.items()},
-        diverged={k: v[3] for k, v in out.items()},
-        mode=mode,
-        solve_stats=None if continuous is None else {
-            k: v[4] for k, v in out.items() if v[4] is not None
-        },
-    )  # fmt: skip
+        f"{len(estimators)} estimators, {mode} mode (one program)")  # fmt: skip
+    out = jax.block_until_ready(_program(traj, e, keys, estimators, continuous))
+    return Reproduction(traj=traj, offsets=e, seeds=jnp.arange(seeds), estimators=estimators,
+                        runs=out, mode=mode)  # fmt: skip
 
 
 def summarize(rep: Reproduction, window: tuple[float, float] = WINDOW) -> list[dict]:
@@ -184,19 +195,19 @@ def summarize(rep: Reproduction, window: tuple[float, float] = WINDOW) -> list[d
     truth = truth_of(rep.traj)
     mask = window_mask(rep.traj.ts, window)
     rows = []
-    for name in ESTIMATORS:
-        per_run = jax.vmap(jax.vmap(lambda est: rmse(est, truth, mask)))(rep.estimate[name])
+    for est in rep.estimators:
+        runs = rep.runs[est.name]
+        per_run = jax.vmap(jax.vmap(lambda x: rmse(x, truth, mask)))(runs.estimate)
         per_run = np.asarray(per_run)
-        diverged = np.asarray(rep.diverged[name])
+        diverged = np.asarray(runs.diverged)
         for i, e in enumerate(np.asarray(rep.offsets)):
             ok = ~diverged[i]
-            values = per_run[i][ok]
-            entry = {"estimator": name, "e": float(e), "rmse": {}, "rmse_std": {},
+            entry = {"estimator": est.name, "e": float(e), "rmse": {}, "rmse_std": {},
                      "diverged": int((~ok).sum()), "runs": int(ok.size)}  # fmt: skip
-            for q in REPORTED[name]:
-                j = ESTIMATE_NAMES.index(q)
-                entry["rmse"][q] = float(values[:, j].mean()) if values.size else None
-                entry["rmse_std"][q] = float(values[:, j].std()) if values.size else None
+            for q in est.reported:
+                stats = stats_over_runs(per_run[i][:, ESTIMATE_NAMES.index(q)], ok)
+                entry["rmse"][q] = stats["mean"]
+                entry["rmse_std"][q] = stats["std"]
             rows.append(entry)
     return rows
 
@@ -216,8 +227,10 @@ def step_statistics(rep: Reproduction) -> list[dict]:
         raise ValueError("step statistics exist only for a mode='continuous' reproduction.")
     rows = []
     seeds = np.asarray(rep.seeds)
+    thesis_of = {est.name: THESIS_TABLE3.get(est.thesis_filter, {})
+                 for est in rep.estimators if est.model is not None}  # fmt: skip
     for name, stats in rep.solve_stats.items():
-        thesis = THESIS_TABLE3.get(name.removesuffix("_thesis"), {})
+        thesis = thesis_of[name]
         for i, e in enumerate(np.asarray(rep.offsets)):
             one = jax.tree.map(lambda leaf, i=i: leaf[i], stats)
             row = {"estimator": name, "e": float(e), **summarize_stats(one)}
