@@ -64,7 +64,8 @@ def get_estimator(name: str | AbstractEstimator) -> AbstractEstimator:
         return _REGISTRY[name]
     except (KeyError, TypeError):
         raise ValueError(
-            f"unknown estimator {name!r}; registered: {', '.join(_REGISTRY)}."
+            f"unknown estimator(s) [{name!r}]; choose from {list(_REGISTRY)} (or register "
+            "yours with register_estimator)."
         ) from None
 
 
@@ -76,6 +77,9 @@ def get_estimators(names) -> tuple[AbstractEstimator, ...]:
     """
     if isinstance(names, str | AbstractEstimator):
         names = (names,)
+    unknown = [n for n in names if not isinstance(n, AbstractEstimator) and n not in _REGISTRY]
+    if unknown:
+        raise ValueError(f"unknown estimator(s) {unknown}; choose from {list(_REGISTRY)}.")
     estimators = tuple(get_estimator(n) for n in names)
     if not estimators:
         raise ValueError(f"give at least one estimator from {list(_REGISTRY)}.")

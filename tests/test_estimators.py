@@ -1,0 +1,140 @@
+"""Estimators as objects (issue 14): the registry, and an estimator defined here, outside the
+package, run through every workflow (Monte Carlo, the reproduction, log estimation, one
+tuning step) with no edit to the package.
+
+Short records at 200 Hz keep the compiled programs small."""
+
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import vke_jax as vk
+from vke_jax.cli import main
+from vke_jax.estimators import DEFAULT_ND_OPTIONS, FilterEstimator, default_nd_model
+from vke_jax.workflows.logs import estimate
+from vke_jax.workflows.montecarlo import monte_carlo
+from vke_jax.workflows.reproduction import reproduce, summarize
+from vke_jax.workflows.tuning import TuningBatch, fit, make_loss, preset_trainables
+
+RATE, DURATION = 200.0, 2.0
+
+# The user's estimator: the ND filter with a slower lambda random walk, under its own name.
+SLOW_LAMBDA = FilterEstimator(
+    name="nd_slow_lambda", label="ND EKF, q_lambda = 1e-4", color="tab:red",
+    model=default_nd_model(q_lambda=1e-4), options=DEFAULT_ND_OPTIONS,
+)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def registered():
+    vk.register_estimator(SLOW_LAMBDA, replace=True)
+    return SLOW_LAMBDA
+
+
+@pytest.fixture(scope="module")
+def record():
+    traj = vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.ThesisManeuver(),
+                       rate=RATE, duration=DURATION)  # fmt: skip
+    return traj, vk.sample_sensors(traj, key=jax.random.key(0))
+
+
+def test_registry_names_and_errors(registered):
+    names = vk.estimator_names()
+    assert names[:5] == ("kinematic", "ls", "nd", "nd_thesis", "nd_static")
+    assert "nd_slow_lambda" in names
+    assert vk.get_estimator("nd_slow_lambda") is SLOW_LAMBDA
+    assert vk.get_estimator(SLOW_LAMBDA) is SLOW_LAMBDA
+    with pytest.raises(ValueError, match=r"unknown estimator\(s\) \['ukf'\]"):
+        vk.get_estimator("ukf")
+    with pytest.raises(ValueError, match="is registered already"):
+        vk.register_estimator(SLOW_LAMBDA.replace(label="another"))
+    with pytest.raises(ValueError, match="non-empty word without commas"):
+        vk.register_estimator(SLOW_LAMBDA.replace(name="a,b"))
+
+
+def test_what_an_estimator_knows():
+    nd, ls, kin = (vk.get_estimator(n) for n in ("nd", "ls", "kinematic"))
+    assert nd.signal_names == ("delta", "omega_f", "omega_r", "r", "ax", "ay")
+    assert ls.signal_names == ("delta", "Tb", "r", "omega_f", "omega_r", "ax", "ay")
+    assert kin.signal_names == ("delta", "omega_f", "omega_r", "r") and kin.model is None
+    assert ls.nees_states == (0, 1, 2, 3, 4, 5, 8, 11, 14) and ls.nis_dof == 5
+    assert nd.nees_states == tuple(range(8)) and nd.nis_dof == 3 and nd.has_lambda
+    assert kin.reported == ("vx", "vy") and not ls.has_lambda
+    assert vk.get_estimator("nd_static").nees_states == (0, 1, 2, 3)
+
+
+def test_the_thesis_priors_by_state_name(record):
+    traj, _ = record
+    nd, ls = vk.get_estimator("nd"), vk.get_estimator("ls")
+    for est, reference in ((nd, vk.nd_initial_state(0.3, vx0=traj.states[0, 0])),
+                           (ls, vk.ls_initial_state(0.3, vx0=traj.states[0, 0],
+                                                    omega_f0=traj.states[0, 3],
+                                                    omega_r0=traj.states[0, 4]))):  # fmt: skip
+        x0, P0 = est.offset_prior(0.3, traj)
+        np.testing.assert_array_equal(np.asarray(x0), np.asarray(reference[0]))
+        np.testing.assert_array_equal(np.asarray(P0), np.asarray(reference[1]))
+
+
+def test_user_estimator_in_monte_carlo(registered):
+    result = monte_carlo([0.3, 0.5], estimators=("nd", registered), rate=RATE,
+                         duration=DURATION, progress=False)  # fmt: skip
+    summary = result.summary()
+    assert list(summary) == ["nd", "nd_slow_lambda"]
+    mine = summary["nd_slow_lambda"]
+    assert mine["diverged"] == 0 and mine["nees_dof"] == 8 and mine["nis_dof"] == 3
+    assert all(np.isfinite(v) for v in mine["rmse_mean"].values())
+    assert mine["rmse_mean"] != summary["nd"]["rmse_mean"]  # another filter, other numbers
+
+
+def test_user_estimator_in_the_reproduction(registered):
+    rep = reproduce(estimators=("kinematic", registered), seeds=1, offsets=(0.5,), rate=RATE,
+                    duration=DURATION)  # fmt: skip
+    rows = summarize(rep)
+    assert [r["estimator"] for r in rows] == ["kinematic", "nd_slow_lambda"]
+    assert rows[1]["diverged"] == 0 and set(rows[1]["rmse"]) == set(vk.ESTIMATE_NAMES)
+    assert rep.lam["nd_slow_lambda"].shape == (1, 1, int(RATE * DURATION) + 1)
+
+
+def test_user_estimator_on_a_log(registered, record):
+    traj, z = record
+    log = {"t": np.asarray(traj.ts), "delta": np.asarray(traj.inputs[:, 0]),
+           **{n: np.asarray(z[:, i]) for i, n in enumerate(vk.SENSOR_NAMES)}}  # fmt: skip
+    out = estimate(log, estimator=registered, chunk_size=150)
+    assert out.diverged_row is None
+    assert out.columns[-2:] == ("lam", "lam_std")
+    assert np.all(np.isfinite(out.column("vx"))) and np.all(out.column("lam_std") > 0)
+    by_name = estimate(log, filter="nd_slow_lambda", chunk_size=150)
+    np.testing.assert_array_equal(by_name.table, out.table)
+
+
+def test_one_tuning_step_of_the_user_estimator(registered, record):
+    traj, z = record
+    batch = TuningBatch(traj, z[None], jnp.full((1,), 0.5))
+    trainables = preset_trainables(registered, ["lambda-noise"])
+    loss = make_loss("rmse", registered, quantities=("vx", "vy"))
+    result = fit(registered.model, trainables, loss, batch, steps=1, progress=False)
+    assert result.ok and result.steps == 1 and np.isfinite(result.final_loss)
+
+
+def test_tree_at_on_a_registered_estimator_is_an_estimator(record):
+    traj, z = record
+    nd = vk.get_estimator("nd")
+    stiff = eqx.tree_at(lambda est: est.model.tire.c2, nd, 40.0)
+    a = jax.jit(lambda: nd.run_record(traj, z, 0.5))()
+    b = jax.jit(lambda: stiff.run_record(traj, z, 0.5))()
+    assert not bool(b.diverged) and stiff.name == "nd"
+    assert not np.allclose(np.asarray(a.estimate), np.asarray(b.estimate))
+
+
+def test_cli_runs_registered_estimators(tmp_path, registered):
+    args = ["reproduce", "--estimators", "nd_static,nd_slow_lambda", "--seeds", "1",
+            "--offsets", "0.5", "--rate", str(RATE), "--no-figures",
+            "--out", str(tmp_path)]  # fmt: skip
+    assert main(args) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert [r["estimator"] for r in summary["results"]] == ["nd_static", "nd_slow_lambda"]
+    assert main(["reproduce", "--estimators", "nd,ukf", "--out", str(tmp_path)]) == 2
