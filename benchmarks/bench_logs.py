@@ -2,9 +2,10 @@
 
 Simulates the thesis manoeuvre followed by cruising for `--rows` samples at 1 kHz, writes the
 noisy log CSV (not timed), then runs `vke_jax.workflows.logs.estimate_csv` twice with the ND filter:
-the first run includes compiling the two chunk programs, the second is warm. Each run is a
-validation pass over the file plus a read-filter-write pass, `--chunk` rows at a time; the
-peak resident memory (ru_maxrss) shows that memory does not grow with the log.
+the first run includes compiling the chunk program (one: the last chunk is padded), the second
+is warm. Each run is a validation pass over the file plus a read-filter-write pass, `--chunk`
+rows at a time; the peak resident memory (ru_maxrss) shows that memory does not grow with the
+log.
 
 Run:  python benchmarks/bench_logs.py [--rows 200000] [--chunk 20000] [--filter nd]
       (--rows 1000000 for the million-row log)
@@ -20,6 +21,7 @@ import jax
 import numpy as np
 
 import vke_jax as vke
+from vke_jax.estimators import estimator_names
 from vke_jax.io import write_csv
 from vke_jax.workflows.logs import estimate_csv
 
@@ -42,7 +44,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rows", type=int, default=200_000)
     parser.add_argument("--chunk", type=int, default=20_000)
-    parser.add_argument("--filter", choices=("nd", "ls", "kinematic"), default="nd")
+    parser.add_argument("--filter", choices=estimator_names(), default="nd")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         log, out = os.path.join(tmp, "log.csv"), os.path.join(tmp, "est.csv")
@@ -55,11 +57,11 @@ def main() -> None:
         )
         for label in ("cold (with compile)", "warm"):
             start = time.perf_counter()
-            info = estimate_csv(log, out, filter=args.filter, chunk_size=args.chunk)
+            info = estimate_csv(log, out, estimator=args.filter, chunk_size=args.chunk)
             wall = time.perf_counter() - start
             rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-            print(f"{label:>20}: {wall:7.1f} s, {info['rows'] / wall:9.0f} rows/s, "
-                  f"diverged at {info['diverged_row']}, peak RSS {rss:.0f} MiB")  # fmt: skip
+            print(f"{label:>20}: {wall:7.1f} s, {info.rows / wall:9.0f} rows/s, "
+                  f"diverged at {info.diverged_row}, peak RSS {rss:.0f} MiB")  # fmt: skip
 
 
 if __name__ == "__main__":

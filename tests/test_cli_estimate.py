@@ -8,11 +8,11 @@ import pytest
 
 from vke_jax import BurckhardtParams, ThesisManeuver, VehicleParams, sample_sensors, simulate
 from vke_jax.cli import main
-from vke_jax.estimators import DEFAULT_ND_OPTIONS, default_nd_model
+from vke_jax.estimators import DEFAULT_ND_OPTIONS, default_nd_model, get_estimator
 from vke_jax.filters.ekf import run_filter
 from vke_jax.filters.models.linear_stochastic import LinearStochasticModel
 from vke_jax.io import save_filter_params, write_csv
-from vke_jax.workflows.logs import estimate, log_initial_state, output_columns
+from vke_jax.workflows.logs import estimate, output_columns
 
 HELD_DELTA_ROWS = (100, 900, 1700)
 
@@ -71,7 +71,7 @@ def test_round_trip_matches_the_in_memory_filter(log, nd_cli):
         delta[i] = delta[i - 1]
     model = default_nd_model()
     first = {"omega_f": cols["omega_f"][0], "omega_r": cols["omega_r"][0], "r": cols["r"][0]}
-    x0, P0 = log_initial_state("nd", first, Rw=model.vehicle.Rw)
+    x0, P0 = get_estimator("nd").replace(model=model).log_prior(first)
     u = np.column_stack([delta, cols["omega_f"], cols["omega_r"]])
     z = np.column_stack([cols["r"], cols["ax"], cols["ay"]])
     ref = run_filter(model, x0, P0, cols["t"], u, z, options=DEFAULT_ND_OPTIONS)
@@ -130,6 +130,10 @@ def test_bad_log_is_exit_code_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("vke estimate: error: ") and "missing column(s) ['omega_r']" in err
     assert "Traceback" not in err
+    # --filter takes any registered estimator name; an unknown one is a user error.
+    assert main(["estimate", "--log", str(path), "--filter", "ukf"]) == 2
+    err = capsys.readouterr().err
+    assert "filter must be one of ['kinematic', 'ls', 'nd'" in err and "'ukf'" in err
 
 
 def test_params_of_the_wrong_filter(log, tmp_path, capsys):

@@ -2,15 +2,17 @@
 
 import csv
 
+import equinox as eqx
 import numpy as np
 import pytest
 
+from vke_jax.estimators import get_estimator
 from vke_jax.io import write_csv
 from vke_jax.workflows.logs import (
     MIN_ROWS,
+    LogRun,
     estimate,
     estimate_csv,
-    log_initial_state,
     output_columns,
     required_columns,
 )
@@ -166,8 +168,41 @@ def test_missing_inputs_are_held_and_missing_measurements_kept(tmp_path):
     # The CSV path fills the same way (empty cells).
     path = _write(tmp_path / "log.csv", cols)
     info = estimate_csv(path, str(tmp_path / "out.csv"), filter="kinematic")
-    assert info["rows"] == 20
-    np.testing.assert_array_equal(info["kept"], est.table)
+    assert isinstance(info, LogRun)
+    assert info.rows == 20
+    np.testing.assert_array_equal(info.kept, est.table)
+
+
+def test_estimator_object_name_and_filter_alias():
+    kinematic = get_estimator("kinematic")
+    by_object = estimate(_good(), estimator=kinematic)
+    by_name = estimate(_good(), estimator="kinematic")
+    by_alias = estimate(_good(), filter="kinematic")
+    np.testing.assert_array_equal(by_object.table, by_name.table)
+    np.testing.assert_array_equal(by_alias.table, by_name.table)
+    assert by_name.estimator == "kinematic" and by_name.x0 is None
+    assert required_columns(kinematic) == ("t", "delta", "omega_f", "omega_r", "r")
+    with pytest.raises(ValueError, match=r"filter must be one of \['kinematic', 'ls', 'nd'"):
+        required_columns("ukf")
+
+
+def test_divergence_is_nan_from_the_first_diverged_row_across_chunks(tmp_path):
+    # Absurd lateral accelerations from row 30 on: the ND filter diverges there, in the
+    # second of three 25-row chunks (the last one padded); the rows from there are NaN.
+    cols = _good(60)
+    cols["ay"][30:] = 1e4
+    ref = estimate(cols)
+    assert ref.diverged_row == 30
+    assert np.isnan(ref.table[30:, 1:]).all() and np.isfinite(ref.table[:30]).all()
+    np.testing.assert_array_equal(ref.table[:, 0], cols["t"])
+    path = _write(tmp_path / "log.csv", cols)
+    out = tmp_path / "out.csv"
+    info = estimate_csv(path, str(out), chunk_size=25)
+    assert info.diverged_row == 30 and info.rows == 60
+    np.testing.assert_array_equal(info.kept, ref.table)
+    lines = out.read_text().splitlines()
+    assert lines[0].split(",") == list(output_columns("nd"))
+    assert lines[31].split(",")[1:] == [""] * 16 and "" not in lines[30].split(",")
 
 
 def test_columns_and_initial_state():
@@ -175,10 +210,12 @@ def test_columns_and_initial_state():
     assert required_columns("ls")[-1] == "ay" and "Tb" in required_columns("ls")
     assert output_columns("nd")[-2:] == ("lam", "lam_std")
     assert len(output_columns("ls")) == 15
-    x0, P0 = log_initial_state("nd", {"omega_f": 70.0, "omega_r": 80.0, "r": 0.1}, Rw=0.3)
+    nd = eqx.tree_at(lambda e: e.model.vehicle.Rw, get_estimator("nd"), 0.3)
+    x0, P0 = nd.log_prior({"omega_f": 70.0, "omega_r": 80.0, "r": 0.1})
     np.testing.assert_allclose(x0, [22.5, 0, 0.1, 0, 0, 0, 0, 1.0])
     assert P0.shape == (8, 8) and P0[0, 0] == 1.0
-    x0, P0 = log_initial_state("ls", {"omega_f": 70.0, "omega_r": 80.0, "r": 0.1}, vx0=20.0)
+    ls = get_estimator("ls")
+    x0, P0 = ls.log_prior({"omega_f": 70.0, "omega_r": 80.0, "r": 0.1}, vx0=20.0)
     assert x0.shape == (17,) and x0[0] == 20.0 and x0[3] == 70.0
 
 

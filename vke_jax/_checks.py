@@ -81,3 +81,41 @@ def as_covariance(
         raise ValueError(f"{name} must have shape ({dim},) or ({dim}, {dim}), got {R.shape}.")
     check_covariance(name, R, definite=definite)
     return R
+
+
+def check_increasing(
+    name: str,
+    t,
+    *,
+    previous: float | None = None,
+    message=None,
+) -> None:
+    """Raise ValueError at the first time of a concrete `t` that is not after the one before.
+
+    One rule for sample times everywhere (the filter core, the plant, the log reader): the
+    times must be strictly increasing; a log read in blocks passes the last time of the
+    previous block as `previous`.
+
+    Args:
+        name: how the default message names the times ("ts").
+        t: (T,) times [s]; NaN compares as not increasing (check finiteness first for a
+            clearer message).
+        previous: the time just before t[0] [s], or None (t[0] is then not checked).
+        message: `message(i, t_i, t_before)` -> the error text for the first offending
+            index i into `t` (Python floats); default "{name} must be strictly increasing;
+            sample {i} (t = {t_i}) is not."
+    """
+    if not is_concrete(t):
+        return
+    arr = np.asarray(t, dtype=float).reshape(-1)
+    before = arr[:-1] if previous is None else np.concatenate([[float(previous)], arr[:-1]])
+    later = arr[1:] if previous is None else arr
+    bad = np.flatnonzero(~(later > before))
+    if not bad.size:
+        return
+    j = int(bad[0])
+    i = j + (1 if previous is None else 0)
+    t_i, t_before = float(arr[i]), float(before[j])
+    if message is None:
+        raise ValueError(f"{name} must be strictly increasing; sample {i} (t = {t_i}) is not.")
+    raise ValueError(message(i, t_i, t_before))

@@ -4,14 +4,9 @@ import argparse
 import os
 import time
 
+from ..estimators import estimator_names
 from ..io import ensure_writable_file, load_filter_params
-from ..workflows.logs import (
-    DEFAULT_CHUNK,
-    default_output_path,
-    estimate_csv,
-    plot_estimate,
-    required_columns,
-)
+from ..workflows.logs import DEFAULT_CHUNK, default_output_path, estimate_csv, required_columns
 
 NAME = "estimate"
 
@@ -32,8 +27,9 @@ def add_parser(subparsers) -> None:
         ),
     )
     p.add_argument("--log", required=True, help="input log CSV")
-    p.add_argument("--filter", choices=("nd", "ls", "kinematic"), default=None,
-                   help="estimator (default: the --params file's, else nd)")  # fmt: skip
+    p.add_argument("--filter", default=None, metavar="NAME",
+                   help=f"estimator: one of {', '.join(estimator_names())} (default: the "
+                        "--params file's, else nd)")  # fmt: skip
     p.add_argument("--params", help="params.json from `vke tune` (the design model)")
     p.add_argument("--out", help="output CSV (default: <log>_estimate.csv)")
     p.add_argument("--plot", action="store_true", help="also write <out>.png with 2-sigma bands")
@@ -68,17 +64,23 @@ def run(args: argparse.Namespace) -> int:
     ensure_writable_file(out)
     print(f"vke estimate: {kind} filter on {args.log} (needs {', '.join(required_columns(kind))})")
     start = time.perf_counter()
-    info = estimate_csv(args.log, out, filter=kind, model=model, chunk_size=args.chunk,
+    info = estimate_csv(args.log, out, estimator=kind, model=model, chunk_size=args.chunk,
                         check_units=not args.no_unit_check)  # fmt: skip
     wall = time.perf_counter() - start
-    print(f"wrote {info['rows']} rows x {len(info['columns'])} columns to {out} "
-          f"({info['rows'] / wall:.0f} rows/s)")  # fmt: skip
+    print(f"wrote {info.rows} rows x {len(info.columns)} columns to {out} "
+          f"({info.rows / wall:.0f} rows/s)")  # fmt: skip
     if args.plot:
+        import matplotlib.pyplot as plt
+
+        from ..plots.logs import plot_estimate
+
         png = os.path.splitext(out)[0] + ".png"
-        plot_estimate(info["columns"], info["kept"], png, title=f"{kind} estimates, {args.log}")
+        fig = plot_estimate(info.columns, info.kept, title=f"{kind} estimates, {args.log}")
+        fig.savefig(png, dpi=100)
+        plt.close(fig)
         print(f"wrote {png}")
-    if info["diverged_row"] is not None:
-        print(f"vke estimate: warning: the filter diverged at data row {info['diverged_row']} "
-              f"(line {info['diverged_row'] + 2}); estimates from there on are empty.")  # fmt: skip
+    if info.diverged_row is not None:
+        print(f"vke estimate: warning: the filter diverged at data row {info.diverged_row} "
+              f"(line {info.diverged_row + 2}); estimates from there on are empty.")  # fmt: skip
         return 1
     return 0

@@ -1,9 +1,10 @@
-"""Estimation on recorded logs: read and validate a sensor log, run a filter, write estimates.
+"""Estimation on recorded logs: validate a sensor log, run an estimator, write estimates.
 
-A log is a table with a header (CSV file, mapping of arrays, or pandas DataFrame), SI units,
-columns in any order (extra columns ignored):
+A log is a table with a header (CSV file, mapping of arrays, or pandas DataFrame; read by
+`vke_jax.io.logs`), SI units, columns in any order (extra columns ignored): ``t`` [s], the
+sample times, strictly increasing (need not be uniform), and the estimator's
+`signal_names` (`required_columns`). For the package's estimators these are
 
-- ``t`` [s] sample times, strictly increasing (need not be uniform);
 - ``delta`` [rad] steer angle (an input);
 - ``omega_f``, ``omega_r`` [rad/s] wheel speeds (inputs of the ND filter and of the
   kinematic estimator, measurements of the LS filter);
@@ -12,77 +13,100 @@ columns in any order (extra columns ignored):
 
 An empty cell (or NaN) in a measurement column is a missing measurement: the filter skips it.
 Blank lines (every cell empty) are skipped.
-An input cannot be missing: an empty input cell holds the last present value of that input
-(zero-order hold, as the filter holds inputs between samples); an input missing in the first
-row is an error. Inputs: ``delta`` and ``Tb`` (LS); ``delta``, ``omega_f``, ``omega_r`` (ND,
-kinematic).
+An input (the estimator's `input_names`) cannot be missing: an empty input cell holds the
+last present value of that input (zero-order hold, as the filter holds inputs between
+samples); an input missing in the first row is an error.
 
-A log has no true initial state. The filters start from the data (`log_initial_state`):
-vx0 = Rw (omega_f + omega_r)/2 and r0 = r of the first row, vy0 = 0, lambda0 = 1, with the
-prior variances `LOG_PRIOR_VAR` (vx, vy: 1 m^2/s^2, r: 0.01 rad^2/s^2, lambda: 1; the ND
-suspension states: 1, the rates' physical range; the LS wheel speeds: 1 rad^2/s^2,
-the LS force chains: the thesis' 1e6). Every one of these is a keyword of `estimate`.
+A log has no true initial state. The filters start from the data (the estimator's
+`log_prior`): vx0 = Rw (omega_f + omega_r)/2 and r0 = r of the first row, vy0 = 0,
+lambda0 = 1, with the prior variances `LOG_PRIOR_VAR` (vx, vy: 1 m^2/s^2, r: 0.01 rad^2/s^2,
+lambda: 1; the ND suspension states: 1, the rates' physical range; the LS wheel speeds:
+1 rad^2/s^2, the LS force chains: the thesis' 1e6). Every one of these is a keyword of
+`estimate`.
 
-Long logs are processed in chunks of `chunk_size` rows carrying (x, P) across chunks: each
-chunk after the first is prefixed with the previous chunk's last sample, with no measurement,
-so that the filter predicts from that time with that input held; the result equals the
-unchunked run. `estimate_csv` streams a CSV file: it validates the whole file first (so a bad
-file fails before any work), then reads, filters and writes one chunk at a time.
+Long logs are processed in chunks of `chunk_size` rows: a filter estimator carries its
+`FilterState` (x, P, time, held input, sample index, divergence) from one chunk to the next
+(`vke_jax.filters.ekf.run_steps`), so the result equals the unchunked run, the split start
+spanning chunks included. The last chunk is padded to the chunk length with samples marked
+invalid (they leave the state as it is), so every chunk runs one compiled program. An
+estimator without a design model (the kinematic) is memoryless and runs block by block.
+`estimate_csv` streams a CSV file: it validates the whole file first (so a bad file fails
+before any work), then reads, filters and writes one chunk at a time.
 
 If the filter diverges, the estimates from the first diverged row on are NaN and
-`LogEstimate.diverged_row` says where.
+`LogEstimate.diverged_row` / `LogRun.diverged_row` say where.
 """
 
-import csv
-import dataclasses
 import math
 import os
-from collections.abc import Iterator, Mapping
+from typing import NamedTuple
 
 import equinox as eqx
-import jax.numpy as jnp
 import numpy as np
 
-from ..estimators import DEFAULT_ND_OPTIONS, default_nd_model
-from ..filters.ekf import FilterOptions, run_filter
-from ..filters.models.kinematic import kinematic_estimate
-from ..filters.models.linear_stochastic import THESIS_P0, LinearStochasticModel
-from ..filters.models.nonlinear_deterministic import NonlinearDeterministicModel
+from .._checks import check_covariance, check_increasing
+from .._constants import ESTIMATE_NAMES
+from ..estimators import AbstractEstimator, FilterEstimator, estimator_names, get_estimator
+from ..filters.ekf import FilterOptions, init_state, model_bounds, run_steps
+from ..io.logs import as_columns, csv_blocks
+from ..io.tables import write_rows
+from ..vehicle.params import VehicleParams
 
-FILTERS = ("nd", "ls", "kinematic")
-ESTIMATE_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr")
-MEASUREMENT_COLUMNS = {"nd": ("r", "ax", "ay"), "ls": ("r", "omega_f", "omega_r", "ax", "ay"),
-                       "kinematic": ("r",)}  # fmt: skip
-INPUT_COLUMNS = {"nd": ("delta", "omega_f", "omega_r"), "ls": ("delta", "Tb"),
-                 "kinematic": ("delta", "omega_f", "omega_r")}  # fmt: skip
-# Prior variances of the log start (SI units squared).
-LOG_PRIOR_VAR = {"vx": 1.0, "vy": 1.0, "r": 0.01, "lam": 1.0, "omega": 1.0,
-                 "suspension": 1.0, "force": THESIS_P0}  # fmt: skip
 MIN_ROWS = 10
 DEFAULT_CHUNK = 20_000
 # Unit checks: beyond these a log is almost surely in other units.
 MAX_DELTA = 1.0  # rad (57 deg at the road wheel)
 MAX_WHEEL_SPEED = 150.0  # m/s of wheel surface speed (540 km/h): more looks like rpm
 MAX_YAW_RATE = 5.0  # rad/s: more looks like deg/s
+# The `diverged_index` of a filter state that has not diverged (any row index is below it).
+_NEVER = np.iinfo(np.int32).max
 
 
-def required_columns(filter_kind: str) -> tuple[str, ...]:
-    """The columns a log needs for a filter ("nd", "ls" or "kinematic"), `t` first."""
-    _check_kind(filter_kind)
-    cols = ("t", *INPUT_COLUMNS[filter_kind], *MEASUREMENT_COLUMNS[filter_kind])
-    return tuple(dict.fromkeys(cols))
+def _estimator(estimator, filter=None, model=None, options=None) -> AbstractEstimator:
+    """The estimator object of a name or object, with `model` / `options` swapped in."""
+    if filter is not None:
+        estimator = filter
+    try:
+        est = get_estimator(estimator)
+    except ValueError:
+        raise ValueError(
+            f"filter must be one of {list(estimator_names())}, got {estimator!r}."
+        ) from None
+    if model is not None:
+        if est.model is None:
+            raise ValueError(f"the {est.name!r} estimator has no design model to replace.")
+        if not isinstance(model, type(est.model)):
+            raise ValueError(
+                f"the {est.name!r} filter needs a {type(est.model).__name__}, got "
+                f"{type(model).__name__}."
+            )
+        est = est.replace(model=model)
+    if options is not None:
+        if not isinstance(est, FilterEstimator):
+            raise ValueError(f"the {est.name!r} estimator takes no filter options.")
+        est = est.replace(options=options)
+    return est
 
 
-def output_columns(filter_kind: str) -> tuple[str, ...]:
-    """Columns of the estimate table: t, the 7 estimates, their _std, and lam, lam_std (ND)."""
-    _check_kind(filter_kind)
+def required_columns(estimator: str | AbstractEstimator = "nd") -> tuple[str, ...]:
+    """The columns a log needs for an estimator (name or object): `t`, then its signals."""
+    return ("t", *_estimator(estimator).signal_names)
+
+
+def output_columns(estimator: str | AbstractEstimator = "nd") -> tuple[str, ...]:
+    """Columns of the estimate table: t, the 7 `ESTIMATE_NAMES`, their _std, and
+    lam, lam_std for an estimator that has lambda (ND)."""
+    est = _estimator(estimator)
     cols = ("t", *ESTIMATE_NAMES, *(f"{n}_std" for n in ESTIMATE_NAMES))
-    return cols + (("lam", "lam_std") if filter_kind == "nd" else ())
+    return cols + (("lam", "lam_std") if est.has_lambda else ())
 
 
-def _check_kind(filter_kind: str) -> None:
-    if filter_kind not in FILTERS:
-        raise ValueError(f"filter must be one of {list(FILTERS)}, got {filter_kind!r}.")
+def _wheel_radius(est: AbstractEstimator) -> float:
+    """Rw [m] of the estimator's vehicle (for the rpm check); the default car's if none."""
+    vehicle = getattr(est.model, "vehicle", None)
+    if vehicle is None:
+        vehicle = getattr(est, "vehicle", None)
+    return float((VehicleParams() if vehicle is None else vehicle).Rw)
 
 
 # ---------------------------------------------------------------- validation
@@ -91,13 +115,13 @@ def _check_kind(filter_kind: str) -> None:
 class _Validator:
     """Checks consecutive blocks of a log and fills missing inputs (state across blocks)."""
 
-    def __init__(self, filter_kind, *, Rw, check_units, where):
-        self.kind = filter_kind
+    def __init__(self, inputs, *, Rw, check_units, where):
+        self.inputs = tuple(inputs)
         self.Rw = float(Rw)
         self.check_units = check_units
         self.where = where  # row index (0-based, whole log) -> "line 7" / "row 5"
         self.last_t = None
-        self.last_input = {c: math.nan for c in INPUT_COLUMNS[filter_kind]}
+        self.last_input = {c: math.nan for c in self.inputs}
         self.rows = 0
 
     def block(self, cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -106,18 +130,17 @@ class _Validator:
         bad = np.flatnonzero(~np.isfinite(t))
         if bad.size:
             raise ValueError(f"{self.where(start + bad[0])}: the time t is empty or not finite.")
-        prev = np.concatenate([[self.last_t], t[:-1]]) if self.last_t is not None else t[:-1]
-        later = t if self.last_t is not None else t[1:]
-        bad = np.flatnonzero(later <= prev)
-        if bad.size:
-            i = int(bad[0]) + (0 if self.last_t is not None else 1)
-            raise ValueError(
-                f"{self.where(start + i)}: time t = {float(t[i])!r} is not after the previous "
-                f"row's t = {float(prev[bad[0]])!r}; t must be strictly increasing (sort the log, "
-                "drop duplicate rows)."
+
+        def message(i, t_i, t_before):
+            return (
+                f"{self.where(start + i)}: time t = {t_i!r} is not after the previous row's "
+                f"t = {t_before!r}; t must be strictly increasing (sort the log, drop "
+                "duplicate rows)."
             )
+
+        check_increasing("t", t, previous=self.last_t, message=message)
         out = dict(cols)
-        for c in INPUT_COLUMNS[self.kind]:
+        for c in self.inputs:
             x = np.array(cols[c], float)
             missing = ~np.isfinite(x)
             if missing.any():
@@ -145,14 +168,15 @@ class _Validator:
 
     def _units(self, cols, start):
         hint = " (pass check_units=False / --no-unit-check if the values are right)"
-        delta = cols["delta"]
-        big = np.flatnonzero(np.abs(delta) > MAX_DELTA)
-        if big.size:
-            raise ValueError(
-                f"{self.where(start + big[0])}: delta = {float(delta[big[0]])!r} is beyond +-"
-                f"{MAX_DELTA} rad at the road wheel; it looks like degrees (multiply by "
-                f"pi/180) or a steering-wheel angle (divide by the steering ratio){hint}."
-            )
+        if "delta" in cols:
+            delta = cols["delta"]
+            big = np.flatnonzero(np.abs(delta) > MAX_DELTA)
+            if big.size:
+                raise ValueError(
+                    f"{self.where(start + big[0])}: delta = {float(delta[big[0]])!r} is beyond "
+                    f"+-{MAX_DELTA} rad at the road wheel; it looks like degrees (multiply by "
+                    f"pi/180) or a steering-wheel angle (divide by the steering ratio){hint}."
+                )
         for c in ("omega_f", "omega_r"):
             if c not in cols:
                 continue
@@ -164,122 +188,14 @@ class _Validator:
                     f"surface speed of {abs(w[big[0]]) * self.Rw:.0f} m/s (Rw = {self.Rw} m); "
                     "it looks like rpm (multiply by 2 pi/60 = 0.10472){hint}."
                 )
-        r = cols["r"]
-        big = np.flatnonzero(np.abs(r) > MAX_YAW_RATE)
-        if big.size:
-            raise ValueError(
-                f"{self.where(start + big[0])}: yaw rate r = {float(r[big[0]])!r} is beyond +-"
-                f"{MAX_YAW_RATE} rad/s; it looks like deg/s (multiply by pi/180){hint}."
-            )
-
-
-def _header_index(header: list[str], needed, source: str) -> dict[str, int]:
-    names = [h.strip() for h in header]
-    seen = set()
-    for n in names:
-        if n in needed and n in seen:
-            raise ValueError(f"{source}: the column {n!r} appears twice in the header.")
-        seen.add(n)
-    missing = [c for c in needed if c not in names]
-    if missing:
-        raise ValueError(
-            f"{source}: missing column(s) {missing}; a log needs {list(needed)} (SI units, "
-            f"header row, any order); found {names}."
-        )
-    return {c: names.index(c) for c in needed}
-
-
-def _parse_cell(text: str, column: str, where: str) -> float:
-    text = text.strip()
-    if text == "" or text.lower() in ("nan", "na"):
-        return math.nan
-    try:
-        return float(text)
-    except ValueError:
-        raise ValueError(
-            f"{where}: column {column!r} holds {text!r}, not a number (use SI units without "
-            "unit suffixes; leave the cell empty for a missing value)."
-        ) from None
-
-
-def _csv_blocks(path: str, needed, chunk_rows: int) -> Iterator[dict[str, np.ndarray]]:
-    """Raw (unvalidated) column blocks of a CSV file, `chunk_rows` rows each."""
-    try:
-        handle = open(path, newline="")
-    except FileNotFoundError:
-        raise ValueError(f"log file {path!r} does not exist.") from None
-    except OSError as err:
-        raise ValueError(f"cannot read log file {path!r}: {err.strerror}.") from None
-    with handle:
-        reader = csv.reader(handle)
-        try:
-            header = next(reader)
-        except StopIteration:
-            raise ValueError(f"log file {path!r} is empty (it needs a header row).") from None
-        except (csv.Error, UnicodeDecodeError) as err:
-            raise ValueError(f"log file {path!r} is not a readable CSV file: {err}.") from None
-        index = _header_index(header, needed, f"log file {path!r}")
-        order = [(c, index[c]) for c in needed]
-        width = max(index.values()) + 1
-        buf = {c: [] for c in needed}
-        line = 1
-        try:
-            for row in reader:
-                line += 1
-                if not row or all(not cell.strip() for cell in row):
-                    continue  # a blank line (e.g. at the end of the file) carries nothing
-                if len(row) < width:
-                    raise ValueError(
-                        f"line {line} of {path!r} has {len(row)} cells, fewer than the header says."
-                    )
-                for c, j in order:
-                    buf[c].append(_parse_cell(row[j], c, f"line {line}"))
-                if len(buf["t"]) == chunk_rows:
-                    yield {c: np.asarray(v, float) for c, v in buf.items()}
-                    buf = {c: [] for c in needed}
-        except (csv.Error, UnicodeDecodeError) as err:
-            raise ValueError(
-                f"log file {path!r}, line {line}: not readable as CSV: {err}."
-            ) from None
-        if buf["t"]:
-            yield {c: np.asarray(v, float) for c, v in buf.items()}
-
-
-def _as_columns(data, needed) -> dict[str, np.ndarray]:
-    """Columns of a mapping of arrays or a pandas DataFrame, as float arrays."""
-    if hasattr(data, "columns") and hasattr(data, "to_numpy"):  # a pandas DataFrame
-        names = [str(c) for c in data.columns]
-        get = lambda c: data[c].to_numpy()  # noqa: E731
-    elif isinstance(data, Mapping):
-        names = [str(c) for c in data.keys()]
-        get = lambda c: data[c]  # noqa: E731
-    else:
-        raise ValueError(
-            "a log must be a mapping of column name -> array or a pandas DataFrame, got "
-            f"{type(data).__name__}."
-        )
-    _header_index(names, needed, "log")
-    cols, length = {}, None
-    for c in needed:
-        raw = np.asarray(get(c))
-        if raw.ndim != 1:
-            raise ValueError(f"log column {c!r} must be 1-D, got shape {raw.shape}.")
-        if length is not None and raw.shape[0] != length:
-            raise ValueError(f"log column {c!r} has {raw.shape[0]} rows, 't' has {length}.")
-        length = raw.shape[0]
-        try:
-            cols[c] = np.asarray(raw, float)
-        except (TypeError, ValueError):
-            for i, v in enumerate(raw):
-                try:
-                    float(np.nan if v is None else v)
-                except (TypeError, ValueError):
-                    raise ValueError(
-                        f"row {i}: column {c!r} holds {v!r}, not a number (use SI units; "
-                        "NaN or None for a missing value)."
-                    ) from None
-            cols[c] = np.array([np.nan if v is None else float(v) for v in raw])
-    return cols
+        if "r" in cols:
+            r = cols["r"]
+            big = np.flatnonzero(np.abs(r) > MAX_YAW_RATE)
+            if big.size:
+                raise ValueError(
+                    f"{self.where(start + big[0])}: yaw rate r = {float(r[big[0]])!r} is beyond "
+                    f"+-{MAX_YAW_RATE} rad/s; it looks like deg/s (multiply by pi/180){hint}."
+                )
 
 
 def _too_few(rows: int, source: str) -> None:
@@ -290,169 +206,95 @@ def _too_few(rows: int, source: str) -> None:
 # ---------------------------------------------------------------- the start and the filter
 
 
-def _model_for(filter_kind, model):
-    if filter_kind == "kinematic":
-        return None
-    if model is None:
-        return default_nd_model() if filter_kind == "nd" else LinearStochasticModel()
-    want = NonlinearDeterministicModel if filter_kind == "nd" else LinearStochasticModel
-    if not isinstance(model, want):
-        raise ValueError(
-            f"the {filter_kind!r} filter needs a {want.__name__}, got {type(model).__name__}."
-        )
-    return model
-
-
-def log_initial_state(
-    filter_kind: str,
-    first_row: Mapping[str, float],
-    *,
-    Rw: float = 0.33,
-    vx0: float | None = None,
-    vy0: float = 0.0,
-    r0: float | None = None,
-    lam0: float = 1.0,
-    var_vx: float = LOG_PRIOR_VAR["vx"],
-    var_vy: float = LOG_PRIOR_VAR["vy"],
-    var_r: float = LOG_PRIOR_VAR["r"],
-    var_lam: float = LOG_PRIOR_VAR["lam"],
-    var_suspension: float = LOG_PRIOR_VAR["suspension"],
-    var_omega: float = LOG_PRIOR_VAR["omega"],
-    var_force: float = LOG_PRIOR_VAR["force"],
-) -> tuple[np.ndarray, np.ndarray]:
-    """The prior (x0, P0) of a log from its first row (see the module docstring).
-
-    Args:
-        filter_kind: "nd" (8 states) or "ls" (17 states).
-        first_row: {column: value} of the first row (omega_f, omega_r, r; missing r -> 0).
-        Rw: wheel radius [m]. vx0 [m/s], vy0 [m/s], r0 [rad/s], lam0 [-]: overrides.
-        var_*: prior variances [SI units squared].
-
-    Returns:
-        (x0 (n,), P0 (n, n)) as NumPy arrays.
-
-    Example:
-        >>> x0, P0 = log_initial_state("nd", {"omega_f": 75.0, "omega_r": 75.0, "r": 0.0})
-    """
-    wf, wr = float(first_row["omega_f"]), float(first_row["omega_r"])
-    vx = Rw * (wf + wr) / 2.0 if vx0 is None else float(vx0)
-    r_first = float(first_row.get("r", 0.0))
-    r = (r_first if math.isfinite(r_first) else 0.0) if r0 is None else float(r0)
-    if not (math.isfinite(vx) and vx > 0):
-        raise ValueError(
-            f"the start speed vx0 = {vx} m/s (from the first row's wheel speeds) must be > 0; "
-            "the filters need a moving car: drop the standstill rows or pass vx0."
-        )
-    if filter_kind == "nd":
-        x0 = np.array([vx, vy0, r, 0.0, 0.0, 0.0, 0.0, lam0])
-        P0 = np.diag([var_vx, var_vy, var_r, *([var_suspension] * 4), var_lam])
-    elif filter_kind == "ls":
-        if not (math.isfinite(wf) and math.isfinite(wr)):
-            raise ValueError("the first row needs both wheel speeds for the LS start.")
-        x0 = np.concatenate([[vx, vy0, r, wf, wr], np.zeros(12)])
-        P0 = np.diag([var_vx, var_vy, var_r, var_omega, var_omega, *([var_force] * 12)])
-    else:
-        raise ValueError(f"no initial state for filter {filter_kind!r} (use 'nd' or 'ls').")
+def _start(est: AbstractEstimator, first, x0, P0, start):
+    """The prior (x0, P0): the estimator's `log_prior` of the first row, or the given one."""
+    guess_x0, guess_P0 = est.log_prior(first, **start)
+    if guess_x0 is None:  # an estimator without a prior (the kinematic)
+        return None, None
+    x0 = guess_x0 if x0 is None else np.asarray(x0, float)
+    P0 = guess_P0 if P0 is None else np.asarray(P0, float)
+    n = guess_x0.shape[0]
+    if x0.shape != (n,) or P0.shape != (n, n):
+        raise ValueError(f"x0 must have shape ({n},) and P0 ({n}, {n}) for the {est.name!r} "
+                         f"filter, got {x0.shape} and {P0.shape}.")  # fmt: skip
+    if not np.all(np.isfinite(x0)) or not np.all(np.isfinite(P0)):
+        raise ValueError("x0 and P0 must be finite.")
+    if not np.allclose(P0, P0.T) or np.any(np.linalg.eigvalsh(0.5 * (P0 + P0.T)) <= 0):
+        raise ValueError("P0 must be symmetric positive definite.")
     return x0, P0
 
 
-def _signals(filter_kind, cols):
-    if filter_kind == "nd":
-        u = np.column_stack([cols["delta"], cols["omega_f"], cols["omega_r"]])
-    else:
-        u = np.column_stack([cols["delta"], cols["Tb"]])
-    z = np.column_stack([cols[c] for c in MEASUREMENT_COLUMNS[filter_kind]])
-    return u, z
-
-
 @eqx.filter_jit
-def _run_chunk(model, x0, P0, ts, us, zs, options):
-    result = run_filter(model, x0, P0, ts, us, zs, options=options)
-    return (result.x[-1], result.P[-1], result.outputs, result.outputs_std,
-            result.diverged_index)  # fmt: skip
+def _run_chunk(est, state, ts, us, zs, valid):
+    state, result = run_steps(est.model, state, ts, us, zs, options=est.options, valid=valid)
+    # Only the reported columns leave the program: XLA drops the rest of the result.
+    run = est.as_run(result)
+    return state, run.estimate, run.std, run.lam, run.lam_std
 
 
 class _Runner:
-    """Runs the filter over consecutive blocks, carrying (x, P), time and input across."""
+    """Runs an estimator over consecutive blocks of a log (a filter carrying its state)."""
 
-    def __init__(self, filter_kind, model, options, x0, P0, chunk_size):
-        self.kind = filter_kind
-        self.model = model
-        self.x = None if x0 is None else jnp.asarray(x0, float)
-        self.P = None if P0 is None else jnp.asarray(P0, float)
-        base = DEFAULT_ND_OPTIONS if filter_kind == "nd" else FilterOptions()
-        base = base if options is None else options
-        self.first_options = dataclasses.replace(base, full_covariance=True)
-        # Later blocks: the same filter without the split start (constraints included).
-        self.later_options = dataclasses.replace(
-            base, splits=1, split_samples=0, full_covariance=True
-        )
-        self.split_rows = base.split_samples if base.splits > 1 else 0
-        if chunk_size is not None and chunk_size <= self.split_rows:
+    def __init__(self, est: AbstractEstimator, x0, P0, length: int):
+        if not isinstance(est, FilterEstimator) and est.model is not None:
             raise ValueError(
-                f"chunk_size must exceed the split-update samples ({self.split_rows}), got "
-                f"{chunk_size}."
+                f"the {est.name!r} estimator has a design model but is not a FilterEstimator; "
+                "logs run filter estimators (carrying their state across chunks) and "
+                "estimators without a model."
             )
-        self.chunk_size = chunk_size
-        self.prev = None  # (t, u) of the last sample of the previous block
+        self.est = est
+        self.x0, self.P0 = x0, P0
+        self.length = length  # every filter chunk is padded to this many samples
+        self.state = None
         self.rows = 0
         self.diverged_row = None
+        if est.model is not None:
+            # What `run_filter` checks of the model, once for the whole log.
+            model_bounds(est.model, est.options)
+            check_covariance("Q (process noise)", est.model.process_noise(), definite=False)
+            check_covariance("R (measurement noise)", est.model.measurement_noise())
 
-    def block(self, cols) -> np.ndarray:
+    def _table(self, t, estimate, std, lam, lam_std) -> np.ndarray:
+        n = len(t)
+        parts = [t[:, None], np.asarray(estimate)[:n], np.asarray(std)[:n]]
+        if self.est.has_lambda:
+            parts += [np.asarray(lam)[:n, None], np.asarray(lam_std)[:n, None]]
+        # A fresh (writable) array: the diverged rows are set to NaN in place.
+        return np.concatenate(parts, axis=1)
+
+    def block(self, cols: dict[str, np.ndarray]) -> np.ndarray:
+        """The estimate table (n, k) of the next n rows of the log (validated columns)."""
         t = cols["t"]
         n = len(t)
-        if self.kind == "kinematic":
-            table = self._kinematic(cols)
-            self.rows += n
-            return table
-        k = len(output_columns(self.kind)) - 1
-        if self.diverged_row is not None:
-            self.rows += n
-            return np.column_stack([t, np.full((n, k), np.nan)])
-        u, z = _signals(self.kind, cols)
-        ts = t
-        if self.prev is not None:
-            # Predict from the previous block's last sample (its input held), no update there.
-            ts = np.concatenate([[self.prev[0]], t])
-            u = np.concatenate([self.prev[1][None], u])
-            z = np.concatenate([np.full((1, z.shape[1]), np.nan), z])
-        head = 1 if self.prev is not None else 0
-        length = len(ts)
-        target = self.chunk_size + head if self.chunk_size is not None else length
-        if self.prev is not None and length < target:
-            # Pad the last block to the usual size (one compiled program): tiny steps after
-            # the end, no measurements; their outputs are dropped.
-            pad = target - length
-            step = 1e-6 * float(np.min(np.diff(ts))) if length > 1 else 1e-9
-            ts = np.concatenate([ts, ts[-1] + step * np.arange(1, pad + 1)])
-            u = np.concatenate([u, np.repeat(u[-1:], pad, axis=0)])
-            z = np.concatenate([z, np.full((pad, z.shape[1]), np.nan)])
-        options = self.first_options if self.prev is None else self.later_options
-        x_last, P_last, y, y_std, div_index = _run_chunk(self.model, self.x, self.P, ts, u, z,
-                                                         options)  # fmt: skip
-        y = np.asarray(y)[head : head + n]
-        y_std = np.asarray(y_std)[head : head + n]
-        div = int(div_index) - head
-        if div < n:
-            self.diverged_row = self.rows + max(div, 0)
-            y[max(div, 0) :] = np.nan
-            y_std[max(div, 0) :] = np.nan
-        self.x, self.P = x_last, P_last
-        self.prev = (float(t[-1]), u[head + n - 1])
+        start = self.rows
         self.rows += n
-        if self.kind == "nd":
-            lam, lam_std = y[:, 7:8], y_std[:, 7:8]
-            return np.column_stack([t, y[:, :7], y_std[:, :7], lam, lam_std])
-        return np.column_stack([t, y, y_std])
-
-    def _kinematic(self, cols):
-        vxy = np.asarray(
-            kinematic_estimate(jnp.asarray(cols["delta"]), jnp.asarray(cols["omega_f"]),
-                               jnp.asarray(cols["omega_r"]), jnp.asarray(cols["r"]))
-        )  # fmt: skip
-        n = len(cols["t"])
-        nan = np.full((n, 5), np.nan)
-        return np.column_stack([cols["t"], vxy, nan, np.full((n, 7), np.nan)])
+        if self.est.model is None:
+            run = self.est.run(t, cols, None, None)
+            return self._table(t, run.estimate, run.std, run.lam, run.lam_std)
+        if self.diverged_row is not None:
+            width = len(ESTIMATE_NAMES) * 2 + (2 if self.est.has_lambda else 0)
+            return np.column_stack([t, np.full((n, width), np.nan)])
+        pad = self.length - n
+        padded = {}
+        for c in ("t", *self.est.signal_names):
+            v = cols[c]
+            if c == "t" or c in self.est.input_names:
+                fill = v[-1]  # the last time (dt = 0) and input: a harmless no-op sample
+            else:
+                fill = np.nan  # no measurement
+            padded[c] = np.concatenate([v, np.full(pad, fill)]) if pad > 0 else v
+        us, zs = self.est.select_signals(padded)
+        valid = np.arange(self.length) < n
+        if self.state is None:
+            self.state = init_state(self.x0, self.P0, padded["t"][0], us[0], never=_NEVER)
+        self.state, estimate, std, lam, lam_std = _run_chunk(
+            self.est, self.state, padded["t"], us, zs, valid
+        )
+        table = self._table(t, estimate, std, lam, lam_std)
+        if bool(self.state.diverged):
+            self.diverged_row = int(self.state.diverged_index)
+            table[self.diverged_row - start :, 1:] = np.nan
+        return table
 
 
 class LogEstimate(eqx.Module):
@@ -460,21 +302,21 @@ class LogEstimate(eqx.Module):
 
     Attributes:
         columns: names of the table's columns (`output_columns`).
-        table: (T, k) the estimates, one row per log row.
-        filter: "nd", "ls" or "kinematic".
-        x0, P0: the prior used (None for kinematic).
+        table: (T, k) the estimates, one row per log row (SI units, NaN where none).
+        estimator: the estimator's name ("nd", "ls", "kinematic", ...).
+        x0, P0: the prior used, (n,) and (n, n) (None without a model).
         diverged_row: index of the first diverged row (estimates NaN from there), or None.
     """
 
     columns: tuple
     table: np.ndarray
-    filter: str
+    estimator: str
     x0: np.ndarray | None
     P0: np.ndarray | None
     diverged_row: int | None
 
     def column(self, name: str) -> np.ndarray:
-        """One column of the table by name."""
+        """One column of the table by name, (T,)."""
         return self.table[:, self.columns.index(name)]
 
     def to_dict(self) -> dict[str, np.ndarray]:
@@ -488,28 +330,30 @@ class LogEstimate(eqx.Module):
         return pd.DataFrame(self.to_dict())
 
 
-def _start(filter_kind, first, model, x0, P0, start):
-    if filter_kind == "kinematic":
-        return None, None
-    Rw = float(model.vehicle.Rw)
-    guess_x0, guess_P0 = log_initial_state(filter_kind, first, Rw=Rw, **start)
-    x0 = guess_x0 if x0 is None else np.asarray(x0, float)
-    P0 = guess_P0 if P0 is None else np.asarray(P0, float)
-    n = guess_x0.shape[0]
-    if x0.shape != (n,) or P0.shape != (n, n):
-        raise ValueError(f"x0 must have shape ({n},) and P0 ({n}, {n}) for the {filter_kind!r} "
-                         f"filter, got {x0.shape} and {P0.shape}.")  # fmt: skip
-    if not np.all(np.isfinite(x0)) or not np.all(np.isfinite(P0)):
-        raise ValueError("x0 and P0 must be finite.")
-    if not np.allclose(P0, P0.T) or np.any(np.linalg.eigvalsh(0.5 * (P0 + P0.T)) <= 0):
-        raise ValueError("P0 must be symmetric positive definite.")
-    return x0, P0
+class LogRun(NamedTuple):
+    """What `estimate_csv` did.
+
+    Attributes:
+        rows: data rows of the log (and of the written table).
+        columns: the written columns (`output_columns`).
+        diverged_row: index of the first diverged row (its cells empty from there), or None.
+        x0, P0: the prior used, (n,) and (n, n) (None without a model).
+        kept: (K, len(columns)) every `keep_every`-th row of the table (for a plot).
+    """
+
+    rows: int
+    columns: tuple[str, ...]
+    diverged_row: int | None
+    x0: np.ndarray | None
+    P0: np.ndarray | None
+    kept: np.ndarray
 
 
 def estimate(
     data,
     *,
-    filter: str = "nd",
+    estimator: str | AbstractEstimator = "nd",
+    filter: str | AbstractEstimator | None = None,
     model=None,
     options: FilterOptions | None = None,
     x0=None,
@@ -522,53 +366,54 @@ def estimate(
 
     Args:
         data: {column: (T,) array} or a pandas DataFrame with the columns of
-            `required_columns(filter)` (extra columns ignored; NaN = missing).
-        filter: "nd" (default), "ls" or "kinematic".
-        model: the design model (default `default_nd_model()` / `LinearStochasticModel()`).
-        options: filter options (default `DEFAULT_ND_OPTIONS` for ND, `FilterOptions()`).
-        x0, P0: the prior; default `log_initial_state` from the first row.
-        chunk_size: run in chunks of this many rows carrying (x, P) (None: one run).
+            `required_columns(estimator)` (SI units, extra columns ignored; NaN = missing).
+        estimator: an estimator object or a registered name (default "nd").
+        filter: the old name of `estimator` (wins when given).
+        model: a design model to run instead of the estimator's (same type).
+        options: filter options instead of the estimator's.
+        x0, P0: the prior, (n,) and (n, n); default the estimator's `log_prior`.
+        chunk_size: run in chunks of this many rows carrying the filter state (None: one
+            run); the numbers equal the unchunked run.
         check_units: reject values that look like degrees, rpm or deg/s.
-        **start: keywords of `log_initial_state` (vx0, vy0, r0, lam0, var_vx, ...).
+        **start: keywords of the estimator's `log_prior` (vx0, vy0, r0, lam0, var_vx, ...).
 
     Returns:
         A `LogEstimate`.
 
     Raises:
-        ValueError: naming the column or row of a bad log (see the module docstring).
+        ValueError: an unknown estimator ("filter must be one of ..."), or naming the column
+            or row of a bad log (see the module docstring).
 
     Example:
         >>> est = estimate({"t": t, "delta": delta, "omega_f": wf, "omega_r": wr,
         ...                 "r": r, "ax": ax, "ay": ay})  # doctest: +SKIP
         >>> est.column("vx")  # doctest: +SKIP
     """
-    _check_kind(filter)
-    model = _model_for(filter, model)
-    needed = required_columns(filter)
-    cols = _as_columns(data, needed)
+    est = _estimator(estimator, filter, model, options)
+    if chunk_size is not None and chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
+    needed = required_columns(est)
+    cols = as_columns(data, needed)
     _too_few(len(cols["t"]), "the log")
-    Rw = 0.33 if model is None else float(model.vehicle.Rw)
-    validator = _Validator(filter, Rw=Rw, check_units=check_units, where=lambda i: f"row {i}")
+    validator = _Validator(est.input_names, Rw=_wheel_radius(est), check_units=check_units,
+                           where=lambda i: f"row {i}")  # fmt: skip
     cols = validator.block(cols)
     first = {c: cols[c][0] for c in needed}
-    x0, P0 = _start(filter, first, model, x0, P0, start)
-    runner = _Runner(filter, model, options, x0, P0, chunk_size)
+    x0, P0 = _start(est, first, x0, P0, start)
     T = len(cols["t"])
-    step = T if chunk_size is None else chunk_size
+    step = T if chunk_size is None else min(chunk_size, T)
+    runner = _Runner(est, x0, P0, step)
     parts = [runner.block({c: v[i : i + step] for c, v in cols.items()}) for i in range(0, T, step)]
-    return LogEstimate(output_columns(filter), np.concatenate(parts), filter, x0, P0,
+    return LogEstimate(output_columns(est), np.concatenate(parts), est.name, x0, P0,
                        runner.diverged_row)  # fmt: skip
-
-
-def _format(v: float) -> str:
-    return "" if math.isnan(v) else repr(float(v))
 
 
 def estimate_csv(
     path: str,
     out: str,
     *,
-    filter: str = "nd",
+    estimator: str | AbstractEstimator = "nd",
+    filter: str | AbstractEstimator | None = None,
     model=None,
     options: FilterOptions | None = None,
     x0=None,
@@ -577,84 +422,56 @@ def estimate_csv(
     check_units: bool = True,
     keep_every: int | None = None,
     **start,
-) -> dict:
+) -> LogRun:
     """Stream a CSV log through an estimator and write the estimates as CSV.
 
     The file is validated completely first (a bad file fails before any work); then it is
     read, filtered and written `chunk_size` rows at a time, so memory does not grow with the
-    log. Output columns: `output_columns(filter)`, full float64 precision, empty = NaN.
+    log. Output columns: `output_columns(estimator)`, full float64 precision, empty = NaN.
 
     Args:
         path: the log CSV. out: the estimates CSV to write.
         keep_every: also return every k-th output row (for a plot); default: about 20000 rows.
-        Others: as `estimate`.
+        Others: as `estimate` (`chunk_size` >= 1 rows, default `DEFAULT_CHUNK`).
 
     Returns:
-        {"rows", "columns", "diverged_row", "x0", "P0", "kept": (K, k) array}.
+        A `LogRun` (rows, columns, diverged_row, x0, P0, kept).
+
+    Raises:
+        ValueError: as `estimate`, naming the line of the file.
     """
-    _check_kind(filter)
-    model = _model_for(filter, model)
+    est = _estimator(estimator, filter, model, options)
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
-    needed = required_columns(filter)
-    Rw = 0.33 if model is None else float(model.vehicle.Rw)
+    needed = required_columns(est)
+    Rw = _wheel_radius(est)
 
     def where(i):
         return f"line {i + 2}"
 
-    validator = _Validator(filter, Rw=Rw, check_units=check_units, where=where)
+    validator = _Validator(est.input_names, Rw=Rw, check_units=check_units, where=where)
     first = None
-    for block in _csv_blocks(path, needed, chunk_size):
+    for block in csv_blocks(path, needed, chunk_size):
         block = validator.block(block)
         if first is None:
             first = {c: block[c][0] for c in needed}
     rows = validator.rows
     _too_few(rows, f"log file {path!r}")
-    x0, P0 = _start(filter, first, model, x0, P0, start)
+    x0, P0 = _start(est, first, x0, P0, start)
     keep_every = max(1, rows // 20_000) if keep_every is None else int(keep_every)
-    validator = _Validator(filter, Rw=Rw, check_units=False, where=where)
-    runner = _Runner(filter, model, options, x0, P0, chunk_size if rows > chunk_size else None)
-    columns = output_columns(filter)
+    validator = _Validator(est.input_names, Rw=Rw, check_units=False, where=where)
+    runner = _Runner(est, x0, P0, min(chunk_size, rows))
+    columns = output_columns(est)
     kept = []
     with open(out, "w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(columns)
-        for block in _csv_blocks(path, needed, chunk_size):
+        write_rows(handle, [columns])
+        for block in csv_blocks(path, needed, chunk_size):
             start_row = runner.rows
             table = runner.block(validator.block(block))
-            writer.writerows([_format(v) for v in row] for row in table)
+            write_rows(handle, table.tolist())
             offset = (-start_row) % keep_every
             kept.append(table[offset::keep_every])
-    return {"rows": rows, "columns": columns, "diverged_row": runner.diverged_row, "x0": x0,
-            "P0": P0, "kept": np.concatenate(kept)}  # fmt: skip
-
-
-def plot_estimate(columns, table, path: str, title: str = "estimates from the log") -> str:
-    """PNG of the estimates with +-2 sigma bands (vx, vy, r, the forces, lambda if present)."""
-    from ..plots.figures import plt
-
-    names = [n for n in (*ESTIMATE_NAMES, "lam") if n in columns]
-    t = table[:, columns.index("t")]
-    fig, axes = plt.subplots(len(names), 1, figsize=(7, 1.8 * len(names)), sharex=True)
-    units = {"vx": "m/s", "vy": "m/s", "r": "rad/s", "lam": "-"}
-    for ax, name in zip(np.atleast_1d(axes), names, strict=True):
-        y = table[:, columns.index(name)]
-        s = table[:, columns.index(f"{name}_std")]
-        ax.plot(t, y, color="tab:blue", lw=1)
-        ax.fill_between(t, y - 2 * s, y + 2 * s, color="tab:blue", alpha=0.2, lw=0)
-        ax.set_ylabel(f"{name} [{units.get(name, 'N')}]")
-        ax.grid(alpha=0.3)
-        finite = y[np.isfinite(y)]
-        if finite.size:
-            lo, hi = float(finite.min()), float(finite.max())
-            pad = 0.3 * (hi - lo) + 1e-3 * max(abs(lo), abs(hi), 1.0)
-            ax.set_ylim(lo - pad, hi + pad)
-    np.atleast_1d(axes)[0].set_title(title + " (+-2 sigma)")
-    np.atleast_1d(axes)[-1].set_xlabel("time [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return LogRun(rows, columns, runner.diverged_row, x0, P0, np.concatenate(kept))
 
 
 def default_output_path(log_path: str) -> str:
@@ -664,11 +481,13 @@ def default_output_path(log_path: str) -> str:
 
 
 __all__ = [
+    "DEFAULT_CHUNK",
+    "MIN_ROWS",
     "LogEstimate",
+    "LogRun",
+    "default_output_path",
     "estimate",
     "estimate_csv",
-    "log_initial_state",
     "output_columns",
-    "plot_estimate",
     "required_columns",
 ]
