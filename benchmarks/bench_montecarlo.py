@@ -44,7 +44,7 @@ def measure(batches, estimators, max_chunk, devices):
             run_s = min(result.run_s, result2.run_s)
         else:
             run_s = result.run_s
-        diverged = sum(int(result.per_run[n]["diverged"].sum()) for n in estimators)
+        diverged = sum(int(run.diverged.sum()) for run in result.per_run.values())
         # The process's high-water mark so far (Linux: KiB): batches run in increasing size,
         # so a flat column means memory does not grow with the number of chunks.
         peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2.0**20

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from vke_jax.cli import main
+from vke_jax.vehicle.params import VehicleParams
 from vke_jax.workflows.montecarlo import Dispersion, monte_carlo
 
 CHUNK = 8
@@ -44,9 +45,14 @@ r = monte_carlo(e, seeds, estimators=("nd",), chunk_size={chunk}, keep=2, progre
                 devices=2)
 assert r.devices == 2
 run, step = r.per_run["nd"], r.per_step["nd"]
-np.savez({out!r}, **{{k: run[k] for k in {keys!r}}}, anees=step["anees"], anis=step["anis"],
-         err_mean=step["err_mean"], kept=r.kept["nd"]["estimate"])
+np.savez({out!r}, **{{k: getattr(run, k) for k in {keys!r}}}, anees=step.anees,
+         anis=step.anis, err_mean=step.err_mean, kept=r.kept.runs["nd"].estimate)
 """
+
+
+def _as_dict(run):
+    """{metric: array} of a `RunMetrics` (or of the dict the sharded run saved)."""
+    return run._asdict() if hasattr(run, "_asdict") else dict(run)
 
 
 @pytest.fixture(scope="module")
@@ -79,6 +85,7 @@ def batch32(base):
 
 
 def _assert_runs_close(a, b, rtol):
+    a, b = _as_dict(a), _as_dict(b)
     for k in PER_RUN_KEYS:
         x, y = np.asarray(a[k]), np.asarray(b[k])
         if x.dtype == bool:
@@ -91,18 +98,18 @@ def test_same_seeds_same_numbers_and_no_recompile(base):
     again = monte_carlo(E32[BASE], np.arange(32)[BASE], **ND)
     assert again.compile_s == 0.0  # the executable is reused
     _assert_runs_close(again.per_run["nd"], base.per_run["nd"], rtol=0.0)
-    np.testing.assert_array_equal(again.per_step["nd"]["anees"], base.per_step["nd"]["anees"])
+    np.testing.assert_array_equal(again.per_step["nd"].anees, base.per_step["nd"].anees)
     other = monte_carlo(E32[BASE], np.arange(32)[BASE] + 100, **ND)
-    assert not np.allclose(other.per_run["nd"]["rmse"], base.per_run["nd"]["rmse"])
+    assert not np.allclose(other.per_run["nd"].rmse, base.per_run["nd"].rmse)
 
 
 def test_result_shapes_and_summary(base):
     runs, T = 6, base.ts.shape[0]
     run, step = base.per_run["nd"], base.per_step["nd"]
-    assert run["rmse"].shape == (runs, 7) and run["converge_time"].shape == (runs, 7)
-    assert step["anees"].shape == (T,) and step["err_mean"].shape == (T, 7)
-    assert base.kept["nd"]["estimate"].shape == (2, T, 7)
-    assert base.kept["truth"].shape == (2, T, 7)
+    assert run.rmse.shape == (runs, 7) and run.converge_time.shape == (runs, 7)
+    assert step.anees.shape == (T,) and step.err_mean.shape == (T, 7)
+    assert base.kept.runs["nd"].estimate.shape == (2, T, 7)
+    assert base.kept.truth.shape == (2, T, 7)
     summary = base.summary()["nd"]
     assert summary["diverged"] == 0 and summary["nonfinite"] == 0
     lo, hi = summary["nees_bounds"]
@@ -115,11 +122,12 @@ def test_nd_32_runs_uniform_offsets(batch32, base):
     result, elapsed = batch32
     run = result.per_run["nd"]
     print(f"32 ND runs: {elapsed:.1f} s ({result.compile_s:.1f} s compile)")
-    assert not run["diverged"].any()
-    assert not run["nonfinite"].any()
-    assert np.all(np.isfinite(run["rmse"]))
+    assert not run.diverged.any()
+    assert not run.nonfinite.any()
+    assert np.all(np.isfinite(run.rmse))
     # Runs 8..13 sit in the second of four chunks here and alone in a padded chunk in `base`.
-    _assert_runs_close({k: v[BASE] for k, v in run.items()}, base.per_run["nd"], rtol=0.0)
+    _assert_runs_close({k: v[BASE] for k, v in _as_dict(run).items()}, base.per_run["nd"],
+                       rtol=0.0)  # fmt: skip
 
 
 def test_nd_256_runs_uniform_offsets():
@@ -129,8 +137,8 @@ def test_nd_256_runs_uniform_offsets():
     result = monte_carlo(e, **ND)
     print(f"256 ND runs: {time.perf_counter() - start:.1f} s")
     run = result.per_run["nd"]
-    assert not run["diverged"].any() and not run["nonfinite"].any()
-    assert np.all(np.isfinite(run["rmse"]))
+    assert not run.diverged.any() and not run.nonfinite.any()
+    assert np.all(np.isfinite(run.rmse))
 
 
 def test_chunked_equals_unchunked():
@@ -141,11 +149,12 @@ def test_chunked_equals_unchunked():
     whole = monte_carlo(e, chunk_size=7, **kw)
     chunked = monte_carlo(e, chunk_size=3, **kw)
     assert chunked.chunk_size == 3
-    a, b = whole.per_run["kinematic"], chunked.per_run["kinematic"]
+    a, b = _as_dict(whole.per_run["kinematic"]), _as_dict(chunked.per_run["kinematic"])
     for k in a:
         np.testing.assert_allclose(a[k], b[k], rtol=1e-12, equal_nan=True, err_msg=k)
     for k in ("err_mean", "err_std"):
-        np.testing.assert_allclose(whole.per_step["kinematic"][k], chunked.per_step["kinematic"][k],
+        np.testing.assert_allclose(getattr(whole.per_step["kinematic"], k),
+                                   getattr(chunked.per_step["kinematic"], k),
                                    rtol=1e-9, atol=1e-12, equal_nan=True)  # fmt: skip
     # The dispersion is data: the runs differ from one another, reproducibly from the key.
     assert np.unique(whole.vx0).size == 7
@@ -163,7 +172,7 @@ def test_batched_maneuver():
     maneuver = eqx.tree_at(lambda m: m.torque, maneuver, torque)
     kw = dict(estimators=("kinematic",), progress=False, duration=1.0, chunk_size=7)
     result = monte_carlo(np.zeros(7), maneuver=maneuver, batched_maneuver=True, **kw)
-    vx_err = result.per_run["kinematic"]["rmse"][:, 0]
+    vx_err = result.per_run["kinematic"].rmse[:, 0]
     assert np.all(np.diff(vx_err) > 0)  # harder braking, more slip, a worse kinematic vx
     with pytest.raises(ValueError, match=r"leading batch axis of 7 runs; maneuver\.torque"):
         bad = eqx.tree_at(lambda m: m.torque, maneuver, 1000.0)
@@ -177,10 +186,100 @@ def test_sharded_equals_unsharded(sharded, base):
     two = np.load(out)
     _assert_runs_close(two, base.per_run["nd"], rtol=RTOL_SHARDED)
     step = base.per_step["nd"]
-    np.testing.assert_allclose(two["anees"], step["anees"], rtol=RTOL_SHARDED)
-    np.testing.assert_allclose(two["anis"], step["anis"], rtol=RTOL_SHARDED)
-    np.testing.assert_allclose(two["kept"], base.kept["nd"]["estimate"],
+    np.testing.assert_allclose(two["anees"], step.anees, rtol=RTOL_SHARDED)
+    np.testing.assert_allclose(two["anis"], step.anis, rtol=RTOL_SHARDED)
+    np.testing.assert_allclose(two["kept"], base.kept.runs["nd"].estimate,
                                rtol=RTOL_SHARDED, atol=1e-6)  # fmt: skip
+
+
+KIN = dict(progress=False, duration=0.5, chunk_size=4)
+
+
+def test_estimator_objects_and_names_share_an_executable():
+    """A registry name and its estimator object are the same program (one compile); a
+    renamed copy keys its results by its own name; a different design constant (the
+    kinematic estimator's vehicle) is a different executable with other numbers."""
+    import dataclasses
+
+    from vke_jax.estimators import get_estimator
+
+    e = np.linspace(0.0, 0.5, 4)
+    by_name = monte_carlo(e, estimators=("kinematic",), **KIN)
+    kin = get_estimator("kinematic")
+    by_object = monte_carlo(e, estimators=(kin,), **KIN)
+    assert by_object.compile_s == 0.0
+    np.testing.assert_array_equal(by_object.per_run["kinematic"].rmse,
+                                  by_name.per_run["kinematic"].rmse)  # fmt: skip
+    renamed = monte_carlo(e, estimators=(kin.replace(name="kin2"),), **KIN)
+    assert renamed.names == ("kin2",) and list(renamed.summary()) == ["kin2"]
+    np.testing.assert_array_equal(renamed.per_run["kin2"].rmse, by_name.per_run["kinematic"].rmse)
+    vehicle = VehicleParams()
+    wider = kin.replace(vehicle=dataclasses.replace(vehicle, Rw=vehicle.Rw * 1.02))
+    other = monte_carlo(e, estimators=(wider,), **KIN)
+    assert other.compile_s > 0.0  # the constants differ: not the cached executable
+    assert not np.allclose(other.per_run["kinematic"].rmse[:, 0],
+                           by_name.per_run["kinematic"].rmse[:, 0])  # fmt: skip
+
+
+def test_compile_cache_is_bounded(monkeypatch):
+    """The executable cache keeps at most CACHE_SIZE entries, least recently used out."""
+    import collections
+
+    from vke_jax.workflows.montecarlo import program
+
+    monkeypatch.setattr(program, "_EXECUTABLES", collections.OrderedDict())
+    monkeypatch.setattr(program, "CACHE_SIZE", 1)
+    e = np.linspace(0.0, 0.5, 4)
+    first = monte_carlo(e, estimators=("kinematic",), **KIN)
+    assert len(program._EXECUTABLES) == 1 and first.compile_s > 0.0
+    monte_carlo(e, estimators=("kinematic",), window=(0.1, 0.5), **KIN)  # another program
+    assert len(program._EXECUTABLES) == 1
+    again = monte_carlo(e + 0.1, estimators=("kinematic",), **KIN)  # evicted: compiles again
+    assert again.compile_s > 0.0 and len(program._EXECUTABLES) == 1
+
+
+def test_program_estimators_options_and_leaves():
+    """Filter estimators run with full covariances and no checkpointing; float leaves of the
+    design models become float64 arrays, integer leaves (ND-static's load_iterations) stay."""
+    from vke_jax.estimators import get_estimator
+    from vke_jax.workflows.montecarlo.program import program_estimators
+
+    nd, nd_static, kin = program_estimators(
+        tuple(get_estimator(n) for n in ("nd", "nd_static", "kinematic"))
+    )
+    assert nd.options.full_covariance and not nd.options.checkpoint
+    assert nd.options.splits == get_estimator("nd").options.splits
+    leaves = jax.tree.leaves(nd.model)
+    assert all(isinstance(a, np.ndarray) and a.dtype == np.float64 for a in leaves)
+    assert isinstance(nd_static.model.load_iterations, int)
+    assert kin is get_estimator("kinematic")
+
+
+def test_stats_over_runs():
+    from vke_jax.evaluation.metrics import stats_over_runs
+
+    values = np.array([1.0, 2.0, 3.0, 100.0])
+    stats = stats_over_runs(values, np.array([True, True, True, False]))
+    assert stats["mean"] == 2.0 and stats["p95"] == pytest.approx(2.9)
+    assert stats["std"] == pytest.approx(np.std([1.0, 2.0, 3.0]))
+    assert stats_over_runs(values, np.zeros(4, bool)) == {"mean": None, "std": None, "p95": None}
+    assert stats_over_runs(values)["mean"] == 26.5
+
+
+def test_figures_are_returned(base):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
+
+    from vke_jax.plots.montecarlo import montecarlo_figures
+
+    figures = montecarlo_figures(base)
+    assert list(figures) == ["envelopes.png", "consistency.png", "rmse_hist.png"]
+    assert all(isinstance(f, Figure) for f in figures.values())
+    for fig in figures.values():
+        plt.close(fig)
 
 
 @pytest.mark.parametrize(
@@ -254,5 +353,5 @@ def test_all_estimators_small_batch():
     assert set(summary["kinematic"]["rmse_mean"]) == {"vx", "vy"}
     for name in ("ls", "nd"):
         run = result.per_run[name]
-        assert np.all(np.isfinite(run["rmse"])) and np.all(np.isfinite(run["nees_mean"]))
-    assert np.all(np.isnan(result.per_run["kinematic"]["rmse"][:, 2:]))
+        assert np.all(np.isfinite(run.rmse)) and np.all(np.isfinite(run.nees_mean))
+    assert np.all(np.isnan(result.per_run["kinematic"].rmse[:, 2:]))

@@ -11,7 +11,6 @@ is fixed for the life of the process; the command then says so). On a GPU host K
 """
 
 import argparse
-import csv
 import os
 import time
 
@@ -42,7 +41,8 @@ def add_parser(subparsers) -> None:
                        help="A:B, offsets drawn uniformly in [A, B] (default 0:1)")  # fmt: skip
     p.add_argument("--maneuver", choices=sorted(MANEUVERS), default="thesis")
     p.add_argument("--estimators", type=_names, default=("nd",),
-                   help="comma-separated, from kinematic,ls,nd (nd)")  # fmt: skip
+                   help="comma-separated registered estimators, e.g. kinematic,ls,nd,nd_static "
+                   "(nd)")  # fmt: skip
     p.add_argument("--devices", type=int, default=1, help="JAX devices to shard over (1)")
     p.add_argument("--chunk", type=int, default=None, help="runs per chunk (64 per device)")
     p.add_argument("--keep", type=int, default=8, help="runs whose trajectories are plotted (8)")
@@ -111,122 +111,29 @@ def _batch(args):
     return e, np.arange(args.runs), how
 
 
-def write_runs_csv(path: str, result) -> None:
-    """One row per run and estimator: run, e, seed, vx0, estimator, rmse_*, ..., diverged."""
-    from .._constants import ESTIMATE_NAMES
-
-    columns = ["run", "e", "seed", "vx0", "estimator", *[f"rmse_{q}" for q in ESTIMATE_NAMES],
-               "nees_mean", "nis_mean", "lam_rmse", "lam_recovery_time", "diverged_time",
-               "nonfinite", "diverged"]  # fmt: skip
-
-    def cell(v):
-        v = float(v)
-        return "" if not np.isfinite(v) else repr(v)
-
-    with open(path, "w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(columns)
-        for name in result.estimators:
-            run = result.per_run[name]
-            for i in range(result.runs):
-                writer.writerow(
-                    [i, repr(float(result.offsets[i])), int(result.seeds[i]),
-                     repr(float(result.vx0[i])), name, *[cell(v) for v in run["rmse"][i]],
-                     cell(run["nees_mean"][i]), cell(run["nis_mean"][i]),
-                     cell(run["lam_rmse"][i]), cell(run["lam_recovery_time"][i]),
-                     cell(run["diverged_time"][i]), int(run["nonfinite"][i]),
-                     int(run["diverged"][i])]
-                )  # fmt: skip
-
-
-def write_figures(result, out: str) -> list[str]:
-    """Error envelopes, ANEES/ANIS with bounds, RMSE histograms; returns the paths."""
+def save_figures(result, out: str) -> list[str]:
+    """Save `plots.montecarlo.montecarlo_figures` as PNG files in `out`; returns the paths."""
     import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    matplotlib.use("Agg")  # files only: no display needed
+    from ..plots import save_figures as save
+    from ..plots.montecarlo import montecarlo_figures
 
-    from .._constants import ESTIMATE_NAMES
-    from ..evaluation.consistency import chi2_bounds
-    from ..workflows.montecarlo import NEES_DOF, NIS_DOF
-
-    ts = result.ts
-    names = result.estimators
-    units = {"vx": "m/s", "vy": "m/s", "r": "rad/s"}
-    paths = []
-
-    fig, axes = plt.subplots(3, len(names), figsize=(4.5 * len(names), 8), squeeze=False,
-                             sharex=True)  # fmt: skip
-    for col, name in enumerate(names):
-        step = result.per_step[name]
-        for row, q in enumerate(("vx", "vy", "r")):
-            ax = axes[row, col]
-            j = ESTIMATE_NAMES.index(q)
-            if result.kept is not None:
-                err = result.kept[name]["estimate"][..., j] - result.kept["truth"][..., j]
-                ax.plot(ts, err.T, lw=0.5, alpha=0.6)
-            mean, std = step["err_mean"][:, j], step["err_std"][:, j]
-            ax.fill_between(ts, mean - 2 * std, mean + 2 * std, color="k", alpha=0.15,
-                            label="mean ± 2 std (all runs)")  # fmt: skip
-            ax.plot(ts, mean, "k", lw=1)
-            ax.set_ylabel(f"{q} error [{units[q]}]")
-            ax.set_title(name if row == 0 else "")
-            if row == 2:
-                ax.set_xlabel("t [s]")
-    axes[0, 0].legend(fontsize="small")
-    fig.tight_layout()
-    paths.append(os.path.join(out, "envelopes.png"))
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
-
-    filters = [n for n in names if n in NEES_DOF]
-    fig, axes = plt.subplots(2, max(1, len(filters)), figsize=(4.5 * max(1, len(filters)), 6),
-                             squeeze=False)  # fmt: skip
-    for col, name in enumerate(filters):
-        step = result.per_step[name]
-        n_ok = step["runs_ok"]
-        for row, (stat, dof) in enumerate((("nees", NEES_DOF[name]), ("nis", NIS_DOF[name]))):
-            ax = axes[row, col]
-            ax.semilogy(ts, step["a" + stat], lw=0.8, label=f"A{stat.upper()} ({n_ok} runs)")
-            if n_ok > 0:
-                lo, hi = chi2_bounds(n_ok, dof)
-                ax.axhline(lo, color="r", ls="--", lw=0.8, label="95% bounds")
-                ax.axhline(hi, color="r", ls="--", lw=0.8)
-            ax.set_title(f"{name}: A{stat.upper()} (dof {dof})")
-            ax.set_xlabel("t [s]")
-            ax.legend(fontsize="small")
-    fig.tight_layout()
-    paths.append(os.path.join(out, "consistency.png"))
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
-
-    fig, axes = plt.subplots(len(names), 3, figsize=(12, 3 * len(names)), squeeze=False)
-    for row, name in enumerate(names):
-        run = result.per_run[name]
-        ok = ~run["diverged"]
-        for col, q in enumerate(("vx", "vy", "r")):
-            ax = axes[row, col]
-            values = run["rmse"][ok, ESTIMATE_NAMES.index(q)]
-            values = values[np.isfinite(values)]
-            if values.size:
-                ax.hist(values, bins=min(30, max(5, values.size // 4)))
-            ax.set_title(f"{name}: RMSE {q} [{units[q]}]")
-    fig.tight_layout()
-    paths.append(os.path.join(out, "rmse_hist.png"))
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
-    return paths
+    return save(montecarlo_figures(result), out, dpi=110)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run `vke montecarlo`."""
     # First: the device count (only possible before JAX's backend starts), then the checks.
     set_cpu_devices(args.devices)
-    from ..workflows.montecarlo import ESTIMATORS, monte_carlo
+    from ..estimators import estimator_names
+    from ..io.montecarlo import write_runs_csv
+    from ..workflows.montecarlo import monte_carlo
 
-    unknown = [n for n in args.estimators if n not in ESTIMATORS]
+    known = estimator_names()
+    unknown = [n for n in args.estimators if n not in known]
     if unknown or not args.estimators:
-        raise ValueError(f"--estimators: unknown {unknown}; choose from {','.join(ESTIMATORS)}.")
+        raise ValueError(f"--estimators: unknown {unknown}; choose from {','.join(known)}.")
     if args.keep < 0:
         raise ValueError(f"--keep must be >= 0, got {args.keep}.")
     out = ensure_writable_dir(args.out)
@@ -257,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
     write_json(os.path.join(out, "metrics.json"), metrics)
     write_runs_csv(os.path.join(out, "runs.csv"), result)
     if not args.no_figures:
-        write_figures(result, out)
+        save_figures(result, out)
     print(
         f"{result.runs} runs on {result.devices} device(s): compile {result.compile_s:.1f} s, "
         f"{metrics['runs_per_s'] or 0:.1f} runs/s; wrote {out}/metrics.json, {out}/runs.csv"
