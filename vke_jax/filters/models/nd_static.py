@@ -10,9 +10,11 @@ law as the 8-state ND model (`nonlinear_deterministic`). The normal loads are th
 suspension at rest under the current tire forces: with zs_ddot = theta_ddot = 0 and the rates
 zero, eqs (6)-(7) give Sf + Sr = 0 and M - Lf Sf + Lr Sr = 0 (M the tire forces' pitching
 moment of eq (7), with the plant's sign convention), so Sf = -Sr = M / (Lf + Lr), and eqs
-(13)-(14) give the loads. M depends on the forces, which depend on the loads: the balance is
-solved by `LOAD_ITERATIONS` fixed-point steps from the static loads (each step shrinks the
-error by about (h + Rw) mu dF/dFz / L ~ 0.1, so two leave ~1% of the ~10% transfer).
+(13)-(14) give the loads. M depends on the forces, which depend on the loads; the Burckhardt
+forces are proportional to the normal load (F = mu(s)/s Fz [sx, sy] with slips that do not
+depend on Fz), so M is affine in the transfer and the balance has a closed form from one
+tire evaluation at unit loads (`static_forces`). A tire law whose forces are not linear in
+the load would need a fixed-point solve here instead.
 The physics is the plant's own (`vehicle.body`, `vehicle.tire`).
 """
 
@@ -29,26 +31,30 @@ from .nonlinear_deterministic import ND_BOUNDS, ND_MEASURED
 
 ND_STATIC_STATE_NAMES = ("vx", "vy", "r", "lam")
 ND_STATIC_OUTPUT_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr", "lam")
-LOAD_ITERATIONS = 2
 
 
-def static_forces(vx, vy, r, omega_f, omega_r, delta, lam, vehicle, tire, iterations):
+def static_forces(vx, vy, r, omega_f, omega_r, delta, lam, vehicle, tire):
     """Tire forces (Fxf, Fyf, Fxr, Fyr) [N] at the normal loads of the static pitch balance.
+
+    With the forces per unit load f_f (front) and f_r (rear), the tire moment of eq (7) is
+    M = a_f Fzf + a_r Fzr (a_f, a_r: the moments of the unit-load forces). The balance
+    Sf = M / (Lf + Lr) with Fzf = Fzf0 - Sf, Fzr = Fzr0 + Sf (eqs (13)-(14), Sr = -Sf) then
+    gives Sf = (a_f Fzf0 + a_r Fzr0) / (Lf + Lr + a_f - a_r).
 
     Args:
         vx, vy [m/s], r [rad/s], omega_f, omega_r [rad/s], delta [rad], lam [-]: as
-            `tire_forces`. iterations: fixed-point steps of the load balance (0: static
-            loads without transfer).
+            `tire_forces`. vehicle, tire: the parameters.
     """
     p = vehicle
-    Fzf, Fzr = normal_loads(0.0, 0.0, p)
-    for _ in range(iterations + 1):
-        forces = tire_forces(vx, vy, r, omega_f, omega_r, delta, Fzf, Fzr, lam, p, tire)
-        # eq (7) at rest with no suspension force: Ip theta_ddot is the tire moment M.
-        _, theta_ddot = heave_pitch_accelerations(0.0, 0.0, delta, forces, p)
-        Sf = theta_ddot * p.Ip / (p.Lf + p.Lr)
-        Fzf, Fzr = normal_loads(Sf, -Sf, p)
-    return forces
+    Fzf0, Fzr0 = normal_loads(0.0, 0.0, p)
+    unit = tire_forces(vx, vy, r, omega_f, omega_r, delta, 1.0, 1.0, lam, p, tire)
+    zero = jnp.zeros_like(unit[0])
+    # eq (7) at rest with no suspension force: Ip theta_ddot is the tire moment.
+    a_f = heave_pitch_accelerations(0.0, 0.0, delta, (unit[0], unit[1], zero, zero), p)[1] * p.Ip
+    a_r = heave_pitch_accelerations(0.0, 0.0, delta, (zero, zero, unit[2], unit[3]), p)[1] * p.Ip
+    Sf = (a_f * Fzf0 + a_r * Fzr0) / (p.Lf + p.Lr + a_f - a_r)
+    Fzf, Fzr = normal_loads(Sf, -Sf, p)
+    return unit[0] * Fzf, unit[1] * Fzf, unit[2] * Fzr, unit[3] * Fzr
 
 
 class NDStaticModel(AbstractDesignModel):
@@ -58,7 +64,6 @@ class NDStaticModel(AbstractDesignModel):
         vehicle, tire: the parameters the filter believes (default: the true ones).
         Q: (4, 4) process-noise spectral density. R: (3, 3) covariance of [r, ax, ay].
         wheel_speed_noise: (2, 2) covariance of the measured wheel speeds, or None.
-        load_iterations: fixed-point steps of the load balance (static).
 
     Args:
         q_lambda: shortcut for Q[3, 3], the random-walk intensity of lambda [1/s].
@@ -74,7 +79,6 @@ class NDStaticModel(AbstractDesignModel):
     Q: jnp.ndarray
     R: jnp.ndarray
     wheel_speed_noise: jnp.ndarray | None
-    load_iterations: int
 
     def __init__(
         self,
@@ -85,7 +89,6 @@ class NDStaticModel(AbstractDesignModel):
         q_lambda: ScalarLike | None = None,
         R=tuple(DEFAULT_R0[i] for i in ND_MEASURED),
         wheel_speed_noise=DEFAULT_R0[1:3],
-        load_iterations: int = LOAD_ITERATIONS,
     ):
         self.vehicle = VehicleParams() if vehicle is None else vehicle
         self.tire = BurckhardtParams() if tire is None else tire
@@ -100,9 +103,6 @@ class NDStaticModel(AbstractDesignModel):
             if wheel_speed_noise is None
             else as_covariance(wheel_speed_noise, 2, "wheel_speed_noise", definite=False)
         )
-        if not (isinstance(load_iterations, int) and load_iterations >= 0):
-            raise ValueError(f"load_iterations must be an int >= 0, got {load_iterations!r}.")
-        self.load_iterations = load_iterations
 
     @property
     def state_names(self):
@@ -121,8 +121,7 @@ class NDStaticModel(AbstractDesignModel):
         return ND_STATIC_OUTPUT_NAMES
 
     def _forces(self, x, u):
-        return static_forces(x[0], x[1], x[2], u[1], u[2], u[0], x[3], self.vehicle, self.tire,
-                             self.load_iterations)  # fmt: skip
+        return static_forces(x[0], x[1], x[2], u[1], u[2], u[0], x[3], self.vehicle, self.tire)
 
     def dynamics(self, x, u):
         vx_dot, vy_dot, r_dot, _, _ = planar_accelerations(
