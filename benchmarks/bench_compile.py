@@ -135,7 +135,7 @@ def child(program: str, cache: str | None, launched: float, batch: int) -> dict:
         out["program_compile_s"] = result.compile_s
         out["first_run_s"] = result.run_s
         out["to_result_s"] = out["call_s"]
-        out["diverged"] = int(sum(int(result.per_run[n]["diverged"].sum()) for n in ("ls", "nd")))
+        out["diverged"] = int(sum(int(run.diverged.sum()) for run in result.per_run.values()))
     out["cache_files_after"] = _count_files(cache)
     out["cache_hits"], out["cache_misses"] = len(collect.hits), len(collect.misses)
     out["not_written"] = collect.unwritten

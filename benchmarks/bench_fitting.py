@@ -6,7 +6,7 @@ default (`FilterOptions(checkpoint=True)`), and the un-checkpointed variant is m
 beside it. Memory is XLA's own accounting of the compiled program (arguments, outputs and
 temporaries from `compiled.memory_analysis()`).
 
-Run: python benchmarks/bench_fitting.py [--batch 64] [--filter ls|nd] [--repeats 3]
+Run: python benchmarks/bench_fitting.py [--batch 64] [--filter ls|nd|...] [--repeats 3]
      [--variants reverse,plain,forward]
 """
 
@@ -18,7 +18,6 @@ import jax
 import jax.numpy as jnp
 
 import vke_jax as vk
-from vke_jax.filters.ekf import FilterOptions
 from vke_jax.workflows.tuning import (
     TuningBatch,
     apply_unconstrained,
@@ -52,15 +51,13 @@ def measure(
     keys = jax.vmap(jax.random.key)(jnp.arange(batch_size))
     z = jax.vmap(lambda k: vk.sample_sensors(traj, key=k))(keys)
     batch = TuningBatch(traj, z, jnp.full((batch_size,), 0.5))
-    if filter_kind == "ls":
-        model, targets = vk.LinearStochasticModel(), ["q"]
-        options = FilterOptions(checkpoint=checkpoint)
-    else:
-        model, targets = vk.default_nd_model(), ["burckhardt"]
-        base = vk.DEFAULT_ND_OPTIONS
-        options = dataclasses.replace(base, checkpoint=checkpoint)
-    trainables = preset_trainables(filter_kind, targets)
-    loss = make_loss("rmse", filter_kind, options=options)
+    est = vk.get_estimator(filter_kind)
+    model = est.model
+    # The tire shape where the model has one (ND), else the process noise (LS).
+    targets = ["burckhardt"] if hasattr(model, "tire") else ["q"]
+    options = dataclasses.replace(est.options, checkpoint=checkpoint)
+    trainables = preset_trainables(est, targets)
+    loss = make_loss("rmse", est, options=options)
     theta = initial_unconstrained(model, trainables)
 
     def f(th, batch):
@@ -87,7 +84,9 @@ def main() -> None:
     """Print the table for the requested filter and batch size."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=64)
-    parser.add_argument("--filter", choices=("ls", "nd"), default="ls")
+    filters = [n for n in vk.estimator_names() if vk.get_estimator(n).model is not None]
+    parser.add_argument("--filter", choices=filters, default="ls",
+                        help="a registered filter estimator")  # fmt: skip
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--variants", default="reverse,plain,forward",
                         help="rows: reverse (checkpointed), plain (reverse, no checkpoint), "

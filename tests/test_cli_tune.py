@@ -78,14 +78,25 @@ def test_bad_params_file(tmp_path):
     with pytest.raises(ValueError, match="not valid JSON"):
         load_filter_params(str(bad))
     bad.write_text(json.dumps({"filter": "xx"}))
-    with pytest.raises(ValueError, match="'filter' must be 'ls' or 'nd'"):
+    with pytest.raises(ValueError, match="'filter' must name a registered filter") as info:
+        load_filter_params(str(bad))
+    for name in ("'ls'", "'nd'", "'nd_thesis'", "'nd_static'"):
+        assert name in str(info.value)
+    bad.write_text(json.dumps({"filter": "kinematic"}))  # registered, but no design model
+    with pytest.raises(ValueError, match="'filter' must name a registered filter"):
+        load_filter_params(str(bad))
+    bad.write_text(json.dumps({"filter": "nd", "Q": 0.0, "R": [1e-5, 0.01, 0.01]}))
+    with pytest.raises(ValueError, match="lacks the key 'tire'"):
+        load_filter_params(str(bad))
+    bad.write_text(json.dumps({"filter": "ls", "Q": 0.1, "R": [1.0, -1.0, 1.0, 1.0, 1.0]}))
+    with pytest.raises(ValueError, match="R must be positive definite"):
         load_filter_params(str(bad))
     with pytest.raises(ValueError, match="does not exist"):
         load_filter_params(str(tmp_path / "missing.json"))
 
 
 def test_rmse_table_lists_every_label_and_quantity():
-    from vke_jax.cli.tune import format_rmse_table
+    from vke_jax.workflows.tuning import format_rmse_table
 
     rows = {"before": {"vx": 0.4384, "vy": 0.5633}, "after": {"vx": 0.4346, "vy": 0.5639}}
     lines = format_rmse_table(rows, names=("vx", "vy")).splitlines()
@@ -95,7 +106,7 @@ def test_rmse_table_lists_every_label_and_quantity():
 
 
 def test_nll_settings_defaults_and_overrides():
-    from vke_jax.cli.tune import nll_settings
+    from vke_jax.workflows.tuning import nll_settings
 
     nd = nll_settings("nd", "nll", None, None, 1000.0)
     assert nd == {"dof": 5.0, "wheel_speed_smoothing_s": 0.036, "wheel_speed_smoothing": 37}
@@ -121,4 +132,74 @@ def test_bad_nll_flags_are_named(tmp_path, capsys, flag, value, message):
         main(["tune", "--filter", "nd", "--tune", "burckhardt", "--loss", "nll", flag, value,
               "--out", str(tmp_path)])  # fmt: skip
     assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["nd_static", "nd_thesis", "nd", "ls"])
+def test_params_round_trip_for_every_registered_filter(tmp_path, name):
+    import equinox as eqx
+
+    from vke_jax import get_estimator
+    from vke_jax.io import save_filter_params
+
+    model = get_estimator(name).model
+    n = model.Q.shape[0]
+    model = eqx.tree_at(lambda m: m.Q, model, model.Q + 1e-3 * np.eye(n))
+    if hasattr(model, "tire"):
+        model = eqx.tree_at(lambda m: m.tire, model, model.tire.with_unit_c1())
+        model = eqx.tree_at(lambda m: m.tire.c2, model, 21.5)
+    path = str(tmp_path / "params.json")
+    save_filter_params(path, get_estimator(name), model)
+    data = json.loads(open(path).read())
+    keys = ["filter", "Q", "R"] + (["tire", "wheel_speed_noise"] if name != "ls" else [])
+    assert list(data) == keys and data["filter"] == name
+    kind, loaded = load_filter_params(path)
+    assert kind == name and type(loaded) is type(model)
+    np.testing.assert_array_equal(np.asarray(loaded.Q), np.asarray(model.Q))
+    np.testing.assert_array_equal(np.asarray(loaded.R), np.asarray(model.R))
+    if hasattr(model, "tire"):
+        assert float(loaded.tire.c2) == 21.5 and float(loaded.tire.c1) == 1.0
+        noise = model.wheel_speed_noise
+        assert (loaded.wheel_speed_noise is None) == (noise is None)
+        if noise is not None:
+            np.testing.assert_array_equal(np.asarray(loaded.wheel_speed_noise), noise)
+    assert eqx.tree_equal(loaded.vehicle, model.vehicle)
+
+
+def test_save_params_needs_a_registered_filter(tmp_path):
+    from vke_jax import get_estimator
+    from vke_jax.io import save_filter_params
+
+    nd = get_estimator("nd")
+    with pytest.raises(ValueError, match="not a registered filter estimator"):
+        save_filter_params(str(tmp_path / "p.json"), nd.replace(name="nd_mine"), nd.model)
+    with pytest.raises(ValueError, match="unknown estimator.*xx"):
+        save_filter_params(str(tmp_path / "p.json"), "xx", nd.model)
+
+
+def test_filter_choices_come_from_the_registry(tmp_path, capsys):
+    # nd_static is accepted (the run stops at the first argument check), kinematic is not.
+    base = ["tune", "--tune", "q", "--lr", "0", "--out", str(tmp_path)]
+    assert main(base + ["--filter", "nd_static"]) == 2
+    assert "--lr must be > 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main(base + ["--filter", "kinematic"])
+    assert exit_info.value.code == 2
+    assert "invalid choice: 'kinematic'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [(["--filter", "ls", "--init", "c1=0.8"], "--init c1 applies to a filter with a tire"),
+     (["--filter", "ls", "--init", "q_lambda=1e-3"], "--init q_lambda applies to a filter "
+      "with a state lam"),
+     (["--filter", "ls", "--tune", "lambda-noise"], "needs the ND filter"),
+     (["--filter", "ls", "--loss", "nll", "--smooth-wheel-speeds", "0.03"],
+      "the LS filter measures them")],
+)  # fmt: skip
+def test_capability_errors_exit_2(tmp_path, capsys, argv, message):
+    base = {"--tune": "q", "--out": str(tmp_path)}
+    for flag, value in zip(argv[::2], argv[1::2], strict=True):
+        base[flag] = value
+    assert main(["tune"] + [x for kv in base.items() for x in kv]) == 2
     assert message in capsys.readouterr().err

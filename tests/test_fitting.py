@@ -13,8 +13,6 @@ from vke_jax.workflows.tuning import (
     ROBUST_ND_NLL,
     Trainable,
     TuningBatch,
-    _forward,
-    _inverse,
     apply_unconstrained,
     fit,
     fit_in_background,
@@ -25,6 +23,7 @@ from vke_jax.workflows.tuning import (
     smoothing_width,
     student_t_nll,
 )
+from vke_jax.workflows.tuning.transforms import _forward, _inverse
 
 
 def _batch(traj, seeds, e=0.5):
@@ -259,7 +258,7 @@ def test_forward_mode_gradient_matches_reverse():
 
 
 def test_frozen_trainables_stay_and_share_the_compiled_gradient():
-    from vke_jax.workflows import tuning as fitting
+    from vke_jax.workflows.tuning import fitting
 
     params = {"a": 2.0, "b": jnp.array(3.0)}  # a Python float leaf, as from eqx.tree_at
     trainables = (Trainable("a", lambda p: p["a"], "identity"),
@@ -297,7 +296,7 @@ def test_nd_burckhardt_shape_recovered_by_nll(thesis_traj_250):
     `vke tune` does), the robust NLL alone (no truth) recovers the curve's shape."""
     import equinox as eqx
 
-    from vke_jax.cli.tune import held_out_rmse
+    from vke_jax.workflows.tuning import held_out_rmse
 
     traj = thesis_traj_250
     train, test = _batch(traj, [0, 1]), _batch(traj, [1000, 1001])
@@ -337,3 +336,43 @@ def test_nd_lambda_noise_tuned_by_nll_follows_the_drop_faster(thesis_traj_250):
 
     tuned, frozen = recovery(result.params), recovery(vk.default_nd_model(q_lambda=0.0))
     assert np.all(np.isfinite(tuned)) and np.all(tuned < np.nan_to_num(frozen, nan=np.inf))
+
+
+def test_presets_follow_the_model_not_the_name():
+    from vke_jax.workflows.tuning import initial_model
+
+    nd = preset_trainables("nd", ["lambda-noise"])
+    static = preset_trainables(vk.get_estimator("nd_static"), ["burckhardt", "lambda-noise"])
+    assert nd[0].index == (7, 7)
+    assert [t.name for t in static] == ["c2", "c3", "q_lambda"] and static[2].index == (3, 3)
+    model = initial_model("nd_static", ("lambda-noise",), {"q_lambda": 1e-4, "c2": 20.0})
+    assert float(model.Q[3, 3]) == 1e-4 and float(model.tire.c2) == 20.0
+    # "q" on a model with zero diagonal entries: raised to 1e-8 for the log-parametrisation.
+    q_start = initial_model("nd", ("q",), {})
+    assert float(jnp.min(jnp.diagonal(q_start.Q))) == 1e-8
+    with pytest.raises(ValueError, match="needs the ND filter"):
+        preset_trainables("ls", ["lambda-noise"])
+    with pytest.raises(ValueError, match="no design model to tune"):
+        preset_trainables("kinematic", ["q"])
+    with pytest.raises(ValueError, match="no design model to tune"):
+        make_loss("rmse", "kinematic")
+    with pytest.raises(ValueError, match="unknown estimator.*xx"):
+        make_loss("rmse", "xx")
+    make_loss("nll", "nd_static", wheel_speed_smoothing=9)  # wheel speeds are its inputs
+
+
+def test_loss_of_an_estimator_object_and_shared_held_out_program(short_traj):
+    from vke_jax.workflows.tuning import batches, held_out_rmse
+
+    ls = vk.get_estimator("ls")
+    batch = _batch(short_traj, [0, 1])
+    model = vk.LinearStochasticModel(Q=0.05)
+    by_name = jax.jit(make_loss("rmse", "ls", window=(0.1, 0.4)))(model, batch)
+    by_object = jax.jit(make_loss("rmse", ls, window=(0.1, 0.4)))(model, batch)
+    assert float(by_name) == float(by_object)
+    # The held-out program is keyed on the estimator: another model reuses it.
+    first = held_out_rmse(ls, model, batch, window=(0.1, 0.4))
+    size = batches._held_out._cached._cache_size()
+    second = held_out_rmse("ls", vk.LinearStochasticModel(), batch, window=(0.1, 0.4))
+    assert batches._held_out._cached._cache_size() == size
+    assert first != second

@@ -1,0 +1,109 @@
+"""Gradient-based tuning through the whole filter (optax), batched over noise seeds.
+
+The user says which leaves are trainable with `Trainable(name, where, transform)`: `where`
+picks the leaf out of the parameters (as in `eqx.tree_at`), `transform` maps an
+unconstrained array to the leaf's value (positivity by `exp`/`softplus`, a covariance by its
+log-diagonal or a Cholesky factor). `fit` runs an optax optimiser on the unconstrained
+values, records a history (loss, gradient norm, values per step), rejects a step whose loss
+or gradient is not finite (and stops, keeping the last good parameters), and can stop early.
+
+Losses are pure functions of (parameters, batch) built by `make_loss(kind, estimator)`:
+the parameters are the estimator's design model, the loss runs
+`estimator.replace(model=model).run_record(...)` on every record of the batch.
+- "rmse": supervised, against the simulator's truth. The loss is the mean over the chosen
+  quantities of (RMSE_q / scale_q)^2, where scale_q is the error a user would call "one
+  unit" (`DEFAULT_SCALES`: 0.1 m/s for vx and vy, 0.01 rad/s for r, 100 N for a force), so
+  quantities of different units weigh alike and the loss is dimensionless.
+- "nll": the negative log-likelihood of the innovations per sample over the window (needs
+  no truth: works on logged data; the window leaves out the start, where the P0 = 1e6 prior
+  dominates the likelihood). `dof=` makes it a Student-t likelihood (robust to the few
+  samples no model explains), `wheel_speed_smoothing=` runs a filter whose wheel speeds
+  are inputs (ND) on averaged wheel speeds (against the bias that input noise gives the
+  likelihood); `ROBUST_ND_NLL` is the setting that recovers the Burckhardt shape.
+- "nees": a consistency loss, (mean normalised error squared / k - 1)^2 over the k reported
+  quantities with their filter standard deviations (the diagonal NEES), which pushes the
+  filter's covariance to match its actual errors.
+
+Gradients flow through the `lax.scan` of the filter, whose step is `jax.checkpoint`ed
+(`FilterOptions(checkpoint=True)`, the default), so the reverse pass stores one carry per
+sample instead of every intermediate.
+
+Modules: `transforms` (Trainable and the transforms), `losses` (make_loss, student_t_nll,
+ROBUST_ND_NLL), `fitting` (fit, fit_in_background, FitResult), `batches` (TuningBatch,
+tuning_batches, held_out_runs, held_out_rmse, format_rmse_table), `presets` (the targets,
+starting models and NLL settings of `vke tune`, by the model's capabilities) and `session`
+(`run_tuning`, the whole `vke tune` workflow, and its report). Every public name is
+re-exported here.
+"""
+
+from .batches import (
+    TuningBatch,
+    format_rmse_table,
+    held_out_rmse,
+    held_out_runs,
+    tuning_batches,
+)
+from .fitting import FitResult, fit, fit_in_background, value_and_grad_of
+from .losses import (
+    DEFAULT_SCALES,
+    ROBUST_ND_NLL,
+    make_loss,
+    smoothing_width,
+    student_t_nll,
+    tunable_estimator,
+    wheel_speed_smoothing_problem,
+)
+from .presets import (
+    INIT_KEYS,
+    TUNE_TARGETS,
+    has_tire,
+    initial_model,
+    lambda_index,
+    nll_settings,
+    preset_trainables,
+    scale_tire_to_unit_c1,
+)
+from .session import TuningOutcome, run_tuning, tire_coefficients, tuning_report
+from .transforms import (
+    Trainable,
+    Transform,
+    apply_unconstrained,
+    float_leaves_as_arrays,
+    initial_unconstrained,
+)
+
+__all__ = [
+    "DEFAULT_SCALES",
+    "INIT_KEYS",
+    "ROBUST_ND_NLL",
+    "TUNE_TARGETS",
+    "FitResult",
+    "Trainable",
+    "Transform",
+    "TuningBatch",
+    "TuningOutcome",
+    "apply_unconstrained",
+    "fit",
+    "fit_in_background",
+    "float_leaves_as_arrays",
+    "format_rmse_table",
+    "has_tire",
+    "held_out_rmse",
+    "held_out_runs",
+    "initial_model",
+    "initial_unconstrained",
+    "lambda_index",
+    "make_loss",
+    "nll_settings",
+    "preset_trainables",
+    "run_tuning",
+    "scale_tire_to_unit_c1",
+    "smoothing_width",
+    "student_t_nll",
+    "tire_coefficients",
+    "tunable_estimator",
+    "tuning_batches",
+    "tuning_report",
+    "value_and_grad_of",
+    "wheel_speed_smoothing_problem",
+]

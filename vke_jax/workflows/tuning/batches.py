@@ -1,0 +1,124 @@
+"""Tuning data (the thesis manoeuvre with training and held-out noise seeds) and held-out
+figures of an estimator on it."""
+
+from collections.abc import Mapping, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..._constants import ESTIMATE_NAMES, WINDOW
+from ..._types import Array, Float
+from ...estimators import AbstractEstimator, get_estimator, truth_of
+from ...evaluation.metrics import rmse, window_mask
+from ...vehicle.maneuvers import ThesisManeuver
+from ...vehicle.params import BurckhardtParams, VehicleParams
+from ...vehicle.plant import Trajectory, simulate
+from ...vehicle.sensors import sample_sensors
+from .transforms import float_leaves_as_arrays
+
+
+class TuningBatch(eqx.Module):
+    """Data to tune on: one true trajectory and S noisy sensor records with offsets.
+
+    Attributes:
+        traj: the true trajectory (its truth is used only by supervised losses).
+        z: (S, T, 5) sensor records [r, omega_f, omega_r, ax, ay].
+        e: (S,) initial offsets of the filters [m/s, m/s, rad/s].
+    """
+
+    traj: Trajectory
+    z: Float[Array, "S T 5"]
+    e: Float[Array, " S"]
+
+
+def tuning_batches(
+    n_train: int, n_test: int, e: float, rate: float, duration: float
+) -> tuple[Trajectory, TuningBatch, TuningBatch]:
+    """The true run of the thesis manoeuvre and its training / held-out batches.
+
+    Args:
+        n_train, n_test: seeds of each batch (training seeds 0.., held-out 1000..).
+        e: initial offset of the filters [m/s, m/s, rad/s].
+        rate: sensor rate [Hz]. duration: run length [s].
+
+    Returns:
+        (traj, train, test): the trajectory (T samples) and the two `TuningBatch`es,
+        z of shape (n_train, T, 5) and (n_test, T, 5).
+    """
+    traj = simulate(VehicleParams(), BurckhardtParams(), ThesisManeuver(), rate=rate,
+                    duration=duration)  # fmt: skip
+
+    def batch(seeds):
+        keys = jax.vmap(jax.random.key)(jnp.asarray(seeds))
+        z = jax.vmap(lambda k: sample_sensors(traj, key=k))(keys)
+        return TuningBatch(traj, z, jnp.full((len(seeds),), float(e)))
+
+    return traj, batch(list(range(n_train))), batch(list(range(1000, 1000 + n_test)))
+
+
+def held_out_runs(
+    estimator: str | AbstractEstimator, model, batch: TuningBatch, window=WINDOW
+) -> tuple[Float[Array, "S 7"], Float[Array, "S T"]]:
+    """The estimator, with `model` as its design model and its own options, on every record
+    of `batch`.
+
+    One compiled program per estimator (its static settings) and batch shape, shared by
+    every model (so the before/after comparisons of a tuning run compile once).
+
+    Args:
+        estimator: a registered name or an estimator with a design model.
+        model: the design model to run. batch: the records.
+        window: time window [s] of the RMSE.
+
+    Returns:
+        (rmse, lam): (S, 7) RMSE per seed of [vx, vy, r, Fxf, Fyf, Fxr, Fyr] over `window`
+        [m/s, rad/s, N] and (S, T) the lambda estimates (NaN without lambda).
+    """
+    est = get_estimator(estimator).replace(model=float_leaves_as_arrays(model))
+    return _held_out(est, tuple(window), batch.traj, batch.z, batch.e)
+
+
+@eqx.filter_jit
+def _held_out(est, window, traj, z, e):
+    # The estimator's arrays (its model) are traced, the rest (name, options, priors) and
+    # the window are static: the program is keyed on the estimator, not on its numbers.
+    mask = window_mask(traj.ts, window)
+
+    def one(zz, ee):
+        run = est.run_record(traj, zz, ee)
+        return rmse(run.estimate, truth_of(traj), mask), run.lam
+
+    return jax.vmap(one)(z, e)
+
+
+def held_out_rmse(
+    estimator: str | AbstractEstimator, model, batch: TuningBatch, window=WINDOW
+) -> dict[str, float]:
+    """Mean over the batch's seeds of the RMSE per quantity over `window` [s].
+
+    Args:
+        estimator, model, batch, window: as `held_out_runs`.
+
+    Returns:
+        {"vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr"} in m/s, rad/s and N.
+    """
+    values = np.asarray(held_out_runs(estimator, model, batch, window)[0]).mean(axis=0)
+    return {q: float(v) for q, v in zip(ESTIMATE_NAMES, values, strict=True)}
+
+
+def format_rmse_table(
+    rows: Mapping[str, Mapping[str, float]],
+    names: Sequence[str] = ("vx", "vy", "Fxf", "Fyf", "Fxr", "Fyr"),
+) -> str:
+    """A text table of RMSE figures: one row per label, one column per quantity.
+
+    Args:
+        rows: {label: {quantity: RMSE}} (as from `held_out_rmse`), in m/s, rad/s or N.
+        names: the quantities to show, in order.
+    """
+    lines = [f"{'held-out RMSE':24}" + "".join(f"{n:>10}" for n in names)]
+    for label, values in rows.items():
+        lines.append(f"{label:24}" + "".join(f"{values[n]:10.4g}" for n in names))
+    return "\n".join(lines)

@@ -1,0 +1,186 @@
+"""Losses of the parameters of an estimator's design model: rmse, nll and nees."""
+
+from collections.abc import Callable, Mapping, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..._constants import ESTIMATE_NAMES, WINDOW
+from ..._types import Array, Float
+from ...estimators import AbstractEstimator, get_estimator, truth_of
+from ...evaluation.metrics import window_mask
+from ...filters.ekf import FilterOptions
+from ...vehicle.sensors import check_smoothing_width, smooth_wheel_speeds
+from .batches import TuningBatch
+
+DEFAULT_SCALES = {"vx": 0.1, "vy": 0.1, "r": 0.01, "Fxf": 100.0, "Fyf": 100.0, "Fxr": 100.0,
+                  "Fyr": 100.0}  # fmt: skip
+
+# The NLL settings that recover the Burckhardt shape with the ND filter (measured on the
+# thesis manoeuvre, 250 Hz, 4 seeds, true c1: the Gaussian NLL on raw wheel speeds is lowest
+# near c2 = 38, this one near c2 = 26-28). The averaging width is in seconds: 36 ms is
+# 9 samples at 250 Hz, 37 at 1 kHz.
+ROBUST_ND_NLL = {"dof": 5.0, "wheel_speed_smoothing_s": 0.036}
+
+
+def tunable_estimator(estimator: str | AbstractEstimator) -> AbstractEstimator:
+    """The estimator (a registered name or an object) checked to have a design model.
+
+    Raises:
+        ValueError: an unknown name, or an estimator without a design model to tune.
+    """
+    est = get_estimator(estimator)
+    if est.model is None:
+        raise ValueError(f"the {est.name} estimator has no design model to tune.")
+    return est
+
+
+def wheel_speed_smoothing_problem(estimator: AbstractEstimator) -> str | None:
+    """Why the estimator cannot run on averaged wheel speeds, or None if it can.
+
+    Averaging is for a design model whose wheel speeds are inputs (`input_names` has
+    omega_f) and that carries their noise (a `wheel_speed_noise`), which the average
+    divides.
+    """
+    model = estimator.model
+    if model is None or "omega_f" not in model.input_names:
+        return (f"is for a filter whose wheel speeds are inputs (the ND filter); the "
+                f"{estimator.name.upper()} filter measures them.")  # fmt: skip
+    if not hasattr(model, "wheel_speed_noise"):
+        return (f"needs a model with a wheel_speed_noise; the {estimator.name} model has "
+                "none.")  # fmt: skip
+    return None
+
+
+def smoothing_width(seconds: float, rate: float) -> int:
+    """The odd number of samples closest to `seconds` [s] at `rate` [Hz] (1 for seconds <= 0).
+
+    Raises:
+        ValueError: a non-finite time, or a rate that is not finite and > 0.
+    """
+    if not (np.isfinite(seconds) and np.isfinite(rate) and rate > 0):
+        raise ValueError(f"need a finite time and a positive rate, got {seconds!r}, {rate!r}.")
+    return 2 * int(round(max(seconds, 0.0) * rate / 2.0)) + 1
+
+
+def student_t_nll(result, dof: float) -> Float[Array, " T"]:
+    """Per-sample negative log-likelihood of the innovations under a Student-t.
+
+    The innovation y_k (m_k measured entries) is taken as multivariate t with `dof` degrees
+    of freedom and scale matrix S_k (the filter's innovation covariance): the Gaussian's
+    log det S_k stays, its quadratic NIS/2 becomes (nu + m)/2 log(1 + NIS/nu), which grows
+    only logarithmically for outliers. Tends to the Gaussian NLL as nu -> inf.
+
+    Args:
+        result: a `FilterResult` (uses loglik, nis, num_measured: (T,) each).
+        dof: degrees of freedom nu > 0.
+
+    Returns:
+        (T,) NLL per sample [nats]; 0 where nothing was measured.
+    """
+    m = result.num_measured.astype(result.nis.dtype)
+    logdet = -2.0 * result.loglik - result.nis - m * jnp.log(2.0 * jnp.pi)
+    norm = (jax.scipy.special.gammaln((dof + m) / 2) - jax.scipy.special.gammaln(dof / 2)
+            - 0.5 * m * jnp.log(dof * jnp.pi))  # fmt: skip
+    return 0.5 * logdet + 0.5 * (dof + m) * jnp.log1p(result.nis / dof) - norm
+
+
+def _check_loss_arguments(kind, est, quantities, dof, wheel_speed_smoothing) -> None:
+    if kind not in ("rmse", "nll", "nees"):
+        raise ValueError(f"loss must be 'rmse', 'nll' or 'nees', got {kind!r}.")
+    if dof is not None and (kind != "nll" or not np.isfinite(dof) or dof <= 0):
+        raise ValueError(f"dof is for the 'nll' loss and must be finite and > 0, got {dof!r}.")
+    if wheel_speed_smoothing != 1:
+        problem = wheel_speed_smoothing_problem(est)
+        if problem is not None:
+            raise ValueError(f"wheel_speed_smoothing {problem}")
+        check_smoothing_width(wheel_speed_smoothing)
+    unknown = [q for q in quantities if q not in ESTIMATE_NAMES]
+    if unknown:
+        raise ValueError(f"unknown quantities {unknown}; choose from {list(ESTIMATE_NAMES)}.")
+
+
+def make_loss(
+    kind: str,
+    estimator: str | AbstractEstimator,
+    *,
+    quantities: Sequence[str] = ESTIMATE_NAMES,
+    scales: Mapping[str, float] | None = None,
+    window: tuple[float, float] = WINDOW,
+    options: FilterOptions | None = None,
+    dof: float | None = None,
+    wheel_speed_smoothing: int = 1,
+) -> Callable:
+    """A loss `loss(model, batch) -> scalar` that runs the estimator over every seed.
+
+    The parameters are the estimator's design model: the loss runs
+    `estimator.replace(model=model).run_record(traj, z, e)` on each record of the batch
+    (a `TuningBatch`, S seeds), from the thesis prior with the batch's offsets.
+
+    Args:
+        kind: "rmse", "nll" or "nees" (see the package docstring).
+        estimator: a registered name ("ls", "nd", ...) or an estimator with a design model.
+        quantities: which of [vx, vy, r, Fxf, Fyf, Fxr, Fyr] the rmse/nees losses use.
+        scales: RMSE scale per quantity (defaults `DEFAULT_SCALES`), in its SI unit.
+        window: time window [s] of the losses.
+        options: filter options (default: the estimator's own, e.g. the ND robust start).
+        dof: "nll" only: None for the Gaussian likelihood of the innovations, or the
+            degrees of freedom nu > 0 of a Student-t likelihood with scale matrix S (robust:
+            a few samples the model cannot explain, e.g. just after a friction jump, pull
+            the optimum much less).
+        wheel_speed_smoothing: for a model with wheel-speed inputs and a
+            `wheel_speed_noise` (ND): an odd width > 1 runs the filter on wheel speeds
+            averaged over that many samples (`sensors.smooth_wheel_speeds`) with the
+            model's wheel-speed noise divided by the width. Against the input-noise bias of
+            the likelihood when tuning the tire curve; the tuned parameters are for raw
+            data (the division happens inside the loss only).
+
+    Returns:
+        loss(model, batch) -> () scalar: "rmse" dimensionless, "nll" nats per sample,
+        "nees" dimensionless.
+
+    Raises:
+        ValueError: an unknown loss, estimator or quantity, an estimator without a design
+            model, or an option that does not apply.
+    """
+    est = tunable_estimator(estimator)
+    _check_loss_arguments(kind, est, quantities, dof, wheel_speed_smoothing)
+    if options is not None:
+        est = est.replace(options=options)
+    scales = {**DEFAULT_SCALES, **(scales or {})}
+    idx = jnp.array([ESTIMATE_NAMES.index(q) for q in quantities])
+    scale = jnp.array([scales[q] for q in quantities])
+
+    def one(model, traj, z, e):
+        if wheel_speed_smoothing != 1:
+            z = smooth_wheel_speeds(z, wheel_speed_smoothing)
+            if model.wheel_speed_noise is not None:
+                model = eqx.tree_at(
+                    lambda m: m.wheel_speed_noise,
+                    model,
+                    model.wheel_speed_noise / wheel_speed_smoothing,
+                )
+        run = est.replace(model=model).run_record(traj, z, e)
+        mask = window_mask(traj.ts, window).astype(float)
+        if kind == "nll":
+            # Over the window: the first samples are dominated by the P0 = 1e6 prior.
+            nll = -run.result.loglik if dof is None else student_t_nll(run.result, dof)
+            return jnp.sum(mask * nll) / jnp.sum(mask)
+        err = (run.estimate - truth_of(traj))[:, idx]
+        if kind == "rmse":
+            return jnp.sum(mask[:, None] * err**2, axis=0) / jnp.sum(mask)
+        nees = jnp.sum((err / run.std[:, idx]) ** 2, axis=-1)
+        return jnp.sum(mask * nees) / jnp.sum(mask)
+
+    def loss(model, batch: TuningBatch):
+        per_seed = jax.vmap(one, in_axes=(None, None, 0, 0))(model, batch.traj, batch.z, batch.e)
+        if kind == "nll":
+            return jnp.mean(per_seed)
+        if kind == "rmse":
+            mse = jnp.mean(per_seed, axis=0)  # (k,) mean square error over seeds
+            return jnp.mean(mse / scale**2)
+        return (jnp.mean(per_seed) / len(quantities) - 1.0) ** 2
+
+    return loss

@@ -1,0 +1,182 @@
+"""The presets behind `vke tune`: trainables by target, starting models, NLL settings.
+
+Every choice is made by what the estimator's design model has (a `tire`, a state named
+"lam", wheel speeds as inputs), never by the estimator's name.
+"""
+
+from collections.abc import Mapping, Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from ...estimators import AbstractEstimator
+from .losses import (
+    ROBUST_ND_NLL,
+    smoothing_width,
+    tunable_estimator,
+    wheel_speed_smoothing_problem,
+)
+from .transforms import Trainable
+
+TUNE_TARGETS = ("q", "r", "burckhardt", "lambda-noise")
+# The keys of `vke tune --init` (see `initial_model`).
+INIT_KEYS = ("c1", "c2", "c3", "q_lambda", "q", "r")
+
+
+def has_tire(model) -> bool:
+    """Whether a design model carries a tire curve (`model.tire`, e.g. Burckhardt's)."""
+    return model is not None and hasattr(model, "tire")
+
+
+def lambda_index(model) -> int | None:
+    """The index of the state named "lam" (the friction scale) in the model, or None."""
+    names = () if model is None else tuple(model.state_names)
+    return names.index("lam") if "lam" in names else None
+
+
+def preset_trainables(
+    estimator: str | AbstractEstimator, targets: Sequence[str]
+) -> list[Trainable]:
+    """The trainables behind `vke tune --tune ...` for the estimator's design model.
+
+    - "q": the diagonal of Q (log-parametrised); "r": the diagonal of R.
+    - "burckhardt" (a model with a `tire`, e.g. ND): c2 and c3 of the filter's tire model.
+      c1 is frozen: c1 and the estimated lambda only appear as their product (which sets
+      the friction peak), so the identifiable quantities are the shape, c2 and c3/c1, which
+      the report gives. `vke tune` first rescales the start to c1 = 1
+      (`BurckhardtParams.with_unit_c1`): the filter's lambda prior, bounds and random walk
+      are set for lambda ~ 1 on the nominal road, and the true shape with c1 = 0.8 gives a
+      66% larger vx error than with c1 = 1 (the trade-off is exact in the force model, not
+      in the filter). Tune it with the robust NLL (`ROBUST_ND_NLL`): the plain Gaussian NLL
+      of the ND filter is lowest at a stiffer, flatter curve (c2 ~ 38), pulled by the
+      wheel-speed noise in the inputs and by the samples right after the friction drop.
+    - "lambda-noise" (a model with a state "lam", e.g. ND): the random-walk intensity
+      Q[i, i] of lambda (i = 7 in the ND model).
+
+    Args:
+        estimator: a registered name or an estimator with a design model.
+        targets: entries of `TUNE_TARGETS`.
+
+    Raises:
+        ValueError: an unknown target, or one the estimator's model does not have.
+    """
+    est = tunable_estimator(estimator)
+    out = []
+    for target in targets:
+        if target not in TUNE_TARGETS:
+            raise ValueError(f"unknown tuning target {target!r}; choose from {TUNE_TARGETS}.")
+        if target == "q":
+            out.append(Trainable("Q", lambda m: m.Q, "diag_exp"))
+        elif target == "r":
+            out.append(Trainable("R", lambda m: m.R, "diag_exp"))
+        elif target == "burckhardt":
+            if not has_tire(est.model):
+                raise ValueError(f"--tune {target} needs the ND filter (--filter nd) or "
+                                 f"another with a tire model; {est.name} has none.")  # fmt: skip
+            out.append(Trainable("c2", lambda m: m.tire.c2, "exp"))
+            out.append(Trainable("c3", lambda m: m.tire.c3, "exp"))
+        else:
+            i = lambda_index(est.model)
+            if i is None:
+                raise ValueError(f"--tune {target} needs the ND filter (--filter nd) or "
+                                 f"another with a state lam; {est.name} has none.")  # fmt: skip
+            out.append(Trainable("q_lambda", lambda m: m.Q, "exp", index=(i, i)))
+    return out
+
+
+def scale_tire_to_unit_c1(model):
+    """The design model with its tire curve scaled to c1 = 1 (`with_unit_c1`).
+
+    The start of a Burckhardt fit: c1 and lambda trade off, so the scale is fixed at c1 = 1
+    and the filter's lambda carries the friction level.
+    """
+    return eqx.tree_at(lambda m: m.tire, model, model.tire.with_unit_c1())
+
+
+def initial_model(
+    estimator: str | AbstractEstimator, targets: Sequence[str], init: Mapping[str, float]
+):
+    """The design model tuning starts from: the estimator's, then the `--init` values.
+
+    Args:
+        estimator: a registered name or an estimator with a design model.
+        targets: the tuning targets (with "q", a zero diagonal entry of Q is raised to 1e-8:
+            the log-parametrised diagonal needs positive starting values).
+        init: {key: value} with keys from `INIT_KEYS`: c1, c2, c3 (the tire's Burckhardt
+            coefficients [-]), q_lambda (lambda's random-walk intensity [1/s]), q and r
+            (Q = q I, R = r I in the model's units).
+
+    Raises:
+        ValueError: an unknown key, or one the estimator's model does not have.
+    """
+    est = tunable_estimator(estimator)
+    model = est.model
+    unknown = [k for k in init if k not in INIT_KEYS]
+    if unknown:
+        raise ValueError(f"unknown --init keys {unknown}; use {', '.join(INIT_KEYS)}.")
+    for key in ("c1", "c2", "c3"):
+        if key in init:
+            if not has_tire(model):
+                raise ValueError(f"--init {key} applies to a filter with a tire model (the ND "
+                                 f"filter) only; {est.name} has none.")  # fmt: skip
+            model = eqx.tree_at(lambda m, k=key: getattr(m.tire, k), model, init[key])
+    if "q" in init:
+        model = eqx.tree_at(lambda m: m.Q, model, init["q"] * jnp.eye(model.Q.shape[0]))
+    if "r" in init:
+        model = eqx.tree_at(lambda m: m.R, model, init["r"] * jnp.eye(model.R.shape[0]))
+    if "q_lambda" in init:
+        i = lambda_index(model)
+        if i is None:
+            raise ValueError("--init q_lambda applies to a filter with a state lam (the ND "
+                             f"filter) only; {est.name} has none.")  # fmt: skip
+        model = eqx.tree_at(lambda m: m.Q, model, model.Q.at[i, i].set(init["q_lambda"]))
+    diagonal = jnp.diagonal(model.Q)
+    if "q" in targets and not bool(jnp.all(diagonal > 0)):
+        # A log-parametrised diagonal needs positive starting values (the ND model's Q is
+        # 0 but for lambda).
+        Q = model.Q + jnp.diag(jnp.where(diagonal > 0, 0.0, 1e-8))
+        model = eqx.tree_at(lambda m: m.Q, model, Q)
+    return model
+
+
+def nll_settings(
+    estimator: str | AbstractEstimator, loss: str, dof: float | None,
+    smoothing_s: float | None, rate: float,
+) -> dict:  # fmt: skip
+    """The NLL options of `vke tune` after defaults.
+
+    A filter whose wheel speeds are inputs (ND) gets `ROBUST_ND_NLL` by default; any other
+    the Gaussian likelihood on raw data.
+
+    Args:
+        estimator: a registered name or an estimator with a design model.
+        loss: the loss kind; the settings apply to "nll" only.
+        dof: Student-t degrees of freedom, inf for Gaussian, None for the default.
+        smoothing_s: wheel-speed averaging window [s] (0: raw), None for the default.
+        rate: sensor rate [Hz].
+
+    Returns:
+        {"dof", "wheel_speed_smoothing_s", "wheel_speed_smoothing"} (the last in samples);
+        Gaussian and raw unless the loss is "nll".
+
+    Raises:
+        ValueError: a setting given for another loss, or averaging for a filter that
+            measures its wheel speeds.
+    """
+    est = tunable_estimator(estimator)
+    if loss != "nll":
+        if dof is not None or smoothing_s is not None:
+            raise ValueError("--nll-dof and --smooth-wheel-speeds apply to --loss nll only.")
+        return {"dof": None, "wheel_speed_smoothing_s": 0.0, "wheel_speed_smoothing": 1}
+    problem = wheel_speed_smoothing_problem(est)
+    if problem is not None:
+        if smoothing_s:
+            raise ValueError(f"--smooth-wheel-speeds {problem}")
+        smoothing_s = 0.0
+    robust = ROBUST_ND_NLL if problem is None else {"dof": None}
+    dof = robust["dof"] if dof is None else (None if np.isinf(dof) else dof)
+    if smoothing_s is None:
+        smoothing_s = robust["wheel_speed_smoothing_s"]
+    width = smoothing_width(smoothing_s, rate)
+    return {"dof": dof, "wheel_speed_smoothing_s": smoothing_s, "wheel_speed_smoothing": width}

@@ -1,0 +1,183 @@
+"""The `vke tune` workflow as a function: simulate, tune, compare on held-out seeds, report."""
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import NamedTuple
+
+import equinox as eqx
+import numpy as np
+
+from ...estimators import AbstractEstimator
+from ...evaluation.metrics import friction_curve_error
+from ...vehicle.params import BurckhardtParams
+from .batches import TuningBatch, held_out_rmse, tuning_batches
+from .fitting import FitResult, fit
+from .losses import DEFAULT_SCALES, make_loss, tunable_estimator
+from .presets import has_tire, initial_model, nll_settings, preset_trainables, scale_tire_to_unit_c1
+from .transforms import Trainable, float_leaves_as_arrays
+
+
+class TuningOutcome(NamedTuple):
+    """What `run_tuning` produced.
+
+    Attributes:
+        estimator: the tuned estimator as it was given (its own design model untouched).
+        trainables: the tuned leaves. result: the `FitResult` (result.params is the tuned
+            design model).
+        report: the report (the `report.json` of `vke tune`; see `tuning_report`).
+    """
+
+    estimator: AbstractEstimator
+    trainables: tuple[Trainable, ...]
+    result: FitResult
+    report: dict
+
+
+def tire_coefficients(tire) -> dict[str, float]:
+    """{"c1", "c2", "c3"} of a Burckhardt tire as Python floats [-]."""
+    return {k: float(getattr(tire, k)) for k in ("c1", "c2", "c3")}
+
+
+def _tire_text(tire) -> str:
+    return "(" + ", ".join(f"{v:.4g}" for v in tire_coefficients(tire).values()) + ")"
+
+
+def tuning_report(
+    estimator: AbstractEstimator, targets: Sequence[str], loss: str, *, trainables,
+    result: FitResult, given, start_model, losses: Mapping[str, Mapping[str, float]],
+    test: TuningBatch, scales: Mapping[str, float] | None, nll: dict, gradient: str,
+    started: float,
+) -> dict:  # fmt: skip
+    """The report of a tuning run (the keys and order of `vke tune`'s report.json).
+
+    Args:
+        estimator: the tuned estimator. targets, loss, gradient: as given to `run_tuning`.
+        trainables, result: the tuned leaves and the fit.
+        given: the starting design model before any rescaling; start_model: the one the
+            fit started from (c1 = 1 for a Burckhardt fit).
+        losses: {"train", "test"} -> {"before", "after"} loss values.
+        test: the held-out batch. scales: the rmse scales given (defaults added here).
+        nll: `nll_settings`. started: `time.perf_counter()` at the start of the run.
+
+    Returns:
+        {"loss", "filter", "tune", "train", "test", "rmse_test_before", "rmse_test_after",
+        "steps", "scales", "nll", "gradient", "message", "wall_s", "tuned"}, and for a
+        model with a tire "identifiable" (c2, c3/c1 and the normalised-curve error against
+        the plant's tire), after a Burckhardt fit also "start_tire",
+        "rmse_test_start_unit_c1" and "rmse_test_true_tire". RMSE in m/s, rad/s, N.
+    """
+    params = result.params
+    report = {
+        "loss": loss,
+        "filter": estimator.name,
+        "tune": list(targets),
+        "train": dict(losses["train"]),
+        "test": dict(losses["test"]),
+        "rmse_test_before": held_out_rmse(estimator, given, test),
+        "rmse_test_after": held_out_rmse(estimator, params, test),
+        "steps": result.steps,
+        "scales": {**DEFAULT_SCALES, **(scales or {})} if loss == "rmse" else None,
+        "nll": nll if loss == "nll" else None,
+        "gradient": gradient,
+        "message": result.message,
+        "wall_s": time.perf_counter() - started,
+        "tuned": {t.name: np.asarray(t.get(params)) for t in trainables},
+    }
+    if has_tire(params):
+        if "burckhardt" in targets:
+            report["start_tire"] = {
+                "given": tire_coefficients(given.tire),
+                "scaled_to_unit_c1": tire_coefficients(start_model.tire),
+            }
+            report["rmse_test_start_unit_c1"] = held_out_rmse(estimator, start_model, test)
+            # The bar of issue 5's demonstration 2: the same filter with the plant's tire.
+            true_tire = eqx.tree_at(lambda m: m.tire, given, BurckhardtParams())
+            report["rmse_test_true_tire"] = held_out_rmse(estimator, true_tire, test)
+        report["identifiable"] = {
+            "c2": float(params.tire.c2),
+            "c3_over_c1": float(params.tire.c3 / params.tire.c1),
+            "curve_error": friction_curve_error(params.tire, BurckhardtParams()),
+        }
+    return report
+
+
+def run_tuning(
+    estimator: str | AbstractEstimator,
+    targets: Sequence[str],
+    *,
+    loss: str = "rmse",
+    init: Mapping[str, float] | None = None,
+    scales: Mapping[str, float] | None = None,
+    nll_dof: float | None = None,
+    smoothing_s: float | None = None,
+    gradient: str = "reverse",
+    train_seeds: int = 4,
+    test_seeds: int = 4,
+    steps: int = 60,
+    learning_rate: float = 0.1,
+    e: float = 0.5,
+    rate: float = 1000.0,
+    duration: float = 3.0,
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> TuningOutcome:
+    """Tune an estimator's design model on the simulated thesis manoeuvre (`vke tune`).
+
+    Simulates the manoeuvre, draws training (seeds 0..) and held-out (1000..) sensor
+    records, starts from `initial_model` (a Burckhardt fit rescaled to c1 = 1), fits the
+    `preset_trainables` of `targets` with Adam on `make_loss(loss, ...)` and reports the
+    losses and held-out RMSE before and after.
+
+    Args:
+        estimator: a registered name or an estimator with a design model.
+        targets: entries of `TUNE_TARGETS`. loss: "rmse", "nll" or "nees".
+        init: starting values (`initial_model`). scales: rmse scales per quantity [SI].
+        nll_dof, smoothing_s: NLL options (`nll_settings`; None: the defaults).
+        gradient: "reverse" or "forward". train_seeds, test_seeds: batch sizes, >= 1.
+        steps: Adam steps, >= 1. learning_rate: > 0.
+        e: initial offset of the filters [m/s, m/s, rad/s]. rate: sensor rate [Hz].
+        duration: run length [s]. progress: show a progress bar.
+        log: called with a line of text at each stage (e.g. `print`); None: silent.
+
+    Returns:
+        A `TuningOutcome`.
+
+    Raises:
+        ValueError: bad arguments, found before any simulation.
+    """
+    if test_seeds < 1:
+        raise ValueError("test_seeds must be >= 1: the report always gives held-out figures.")
+    say = log if log is not None else (lambda _text: None)
+    est = tunable_estimator(estimator)
+    trainables = tuple(preset_trainables(est, targets))
+    nll = nll_settings(est, loss, nll_dof, smoothing_s, rate)
+    given = initial_model(est, targets, init or {})
+    model0 = given
+    if "burckhardt" in targets:
+        # c1 and lambda trade off: fix the scale at c1 = 1 and let lambda carry the level.
+        model0 = scale_tire_to_unit_c1(given)
+        say(f"start tire (c1, c2, c3) = {_tire_text(given.tire)} scaled to c1 = 1: "
+            f"{_tire_text(model0.tire)}")  # fmt: skip
+    started = time.perf_counter()
+    say(f"simulating; {train_seeds} training and {test_seeds} held-out seeds")
+    _, train, test = tuning_batches(train_seeds, test_seeds, e, rate, duration)
+    loss_fn = make_loss(loss, est, scales=scales, dof=nll["dof"],
+                        wheel_speed_smoothing=nll["wheel_speed_smoothing"])  # fmt: skip
+    # Arrays traced, other leaves (an int setting of a model) static; Python floats made
+    # arrays first, so that they are traced too and every model shares one program.
+    compiled_loss = eqx.filter_jit(loss_fn)
+
+    def loss_jit(model, batch):
+        return compiled_loss(float_leaves_as_arrays(model), batch)
+
+    before = {"train": float(loss_jit(model0, train)), "test": float(loss_jit(model0, test))}
+    say(f"tuning {', '.join(t.name for t in trainables)} by the {loss} loss "
+        f"({gradient}-mode gradient)")  # fmt: skip
+    result = fit(model0, trainables, loss_fn, train, learning_rate=learning_rate, steps=steps,
+                 gradient=gradient, progress=progress)  # fmt: skip
+    after = {"train": result.final_loss, "test": float(loss_jit(result.params, test))}
+    losses = {k: {"before": before[k], "after": after[k]} for k in ("train", "test")}
+    report = tuning_report(est, targets, loss, trainables=trainables, result=result,
+                           given=given, start_model=model0, losses=losses, test=test,
+                           scales=scales, nll=nll, gradient=gradient, started=started)  # fmt: skip
+    return TuningOutcome(est, trainables, result, report)
