@@ -138,3 +138,15 @@ def test_cli_runs_registered_estimators(tmp_path, registered):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert [r["estimator"] for r in summary["results"]] == ["nd_static", "nd_slow_lambda"]
     assert main(["reproduce", "--estimators", "nd,ukf", "--out", str(tmp_path)]) == 2
+
+
+def test_import_does_not_start_the_backend():
+    """Importing the package (registry included) leaves JAX's backend unstarted, so that
+    `vke montecarlo --devices K` can still set the CPU device count."""
+    import subprocess
+    import sys
+
+    code = ("import vke_jax, vke_jax.cli; from jax._src import xla_bridge; "
+            "print(xla_bridge.backends_are_initialized())")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False", out

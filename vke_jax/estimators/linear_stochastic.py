@@ -1,5 +1,7 @@
 """The thesis' linear stochastic (LS) EKF as an estimator: 17 states, forces as random walks."""
 
+import functools
+
 from .._types import Array, Float, ScalarLike
 from ..filters.continuous import ContinuousOptions
 from ..filters.ekf import FilterOptions
@@ -7,10 +9,21 @@ from ..filters.models.linear_stochastic import LinearStochasticModel
 from ..vehicle.plant import Trajectory
 from ._base import EstimatorRun, FilterEstimator
 
-LS = FilterEstimator(name="ls", label="LS EKF", color="tab:orange",
-                     model=LinearStochasticModel(), options=FilterOptions(),
-                     thesis_filter="ls",
-                     description="17-state LS EKF, thesis Q0 = 0.1 I, P0 = 1e6 I")  # fmt: skip
+
+# A factory, not a module constant: building the model's arrays at import would start JAX's
+# backend, after which the CPU device count can no longer be set (`vke montecarlo --devices`).
+@functools.cache
+def ls_estimator() -> FilterEstimator:
+    """The registered "ls" estimator: the thesis' LS EKF (Q0 = 0.1 I, P0 = 1e6 I)."""
+    return FilterEstimator(
+        name="ls",
+        label="LS EKF",
+        color="tab:orange",
+        model=LinearStochasticModel(),
+        options=FilterOptions(),
+        thesis_filter="ls",
+        description="17-state LS EKF, thesis Q0 = 0.1 I, P0 = 1e6 I",
+    )
 
 
 def run_ls(
@@ -33,6 +46,7 @@ def run_ls(
         continuous: run the continuous-time (Kalman-Bucy) mode with these solver settings
             instead (`options` is then unused); `solve_stats` is filled.
     """
-    est = LS.replace(model=LS.model if model is None else model,
-                     options=LS.options if options is None else options)  # fmt: skip
+    ls = ls_estimator()
+    est = ls.replace(model=ls.model if model is None else model,
+                     options=ls.options if options is None else options)  # fmt: skip
     return est.run_record(traj, z, e, continuous=continuous)

@@ -1,5 +1,7 @@
 """The ND EKF with static load transfer (the thesis' Chapter V future work): 4 states."""
 
+import functools
+
 from ..filters.models.nd_static import NDStaticModel
 from ._base import FilterEstimator
 from .nonlinear_deterministic import DEFAULT_ND_OPTIONS, DEFAULT_ND_Q_LAMBDA
@@ -9,7 +11,16 @@ DESCRIPTION = (
     "balance, no suspension states; the thesis' Chapter V future work), the robust "
     "ND start"
 )
-ND_STATIC = FilterEstimator(name="nd_static", label="ND EKF, static load transfer",
-                            color="tab:purple", model=NDStaticModel(q_lambda=DEFAULT_ND_Q_LAMBDA),
-                            options=DEFAULT_ND_OPTIONS,
-                            description=DESCRIPTION)  # fmt: skip
+
+
+@functools.cache
+def nd_static_estimator() -> FilterEstimator:
+    """The registered "nd_static" estimator (built on first use)."""
+    return FilterEstimator(
+        name="nd_static",
+        label="ND EKF, static load transfer",
+        color="tab:purple",
+        model=NDStaticModel(q_lambda=DEFAULT_ND_Q_LAMBDA),
+        options=DEFAULT_ND_OPTIONS,
+        description=DESCRIPTION,
+    )

@@ -6,6 +6,8 @@ P0 = 1e6 I; `THESIS_ND_OPTIONS` with `thesis_nd_model()` is the plain one-update
 EKF that the thesis' discrete equivalent would be (`estimators.nd_thesis`).
 """
 
+import functools
+
 from .._types import Array, Float, ScalarLike
 from ..filters.continuous import ContinuousOptions
 from ..filters.ekf import FilterOptions
@@ -55,12 +57,18 @@ DESCRIPTION = (
     "noise in the innovation covariance, lambda random walk; in continuous mode the bounds "
     "become a prior variance of 1 on the suspension states"
 )
-ND = FilterEstimator(
-    name="nd", label="ND EKF", color="tab:blue", model=default_nd_model(),
-    options=DEFAULT_ND_OPTIONS, suspension_P0=DEFAULT_ND_SUSPENSION_P0,
-    continuous_suspension_P0=CONTINUOUS_ND_SUSPENSION_P0, thesis_filter="nd",
-    description=DESCRIPTION,
-)  # fmt: skip
+
+
+@functools.cache
+def nd_estimator() -> FilterEstimator:
+    """The registered "nd" estimator: the robust default ND EKF (built on first use, so that
+    importing the package does not start JAX's backend)."""
+    return FilterEstimator(
+        name="nd", label="ND EKF", color="tab:blue", model=default_nd_model(),
+        options=DEFAULT_ND_OPTIONS, suspension_P0=DEFAULT_ND_SUSPENSION_P0,
+        continuous_suspension_P0=CONTINUOUS_ND_SUSPENSION_P0, thesis_filter="nd",
+        description=DESCRIPTION,
+    )  # fmt: skip
 
 
 def run_nd(
@@ -88,9 +96,10 @@ def run_nd(
             instead (`options`, the split start and the bounds, is then unused: pass
             `suspension_P0=CONTINUOUS_ND_SUSPENSION_P0` for the physical prior).
     """
-    est = ND.replace(
-        model=ND.model if model is None else model,
-        options=ND.options if options is None else options,
+    nd = nd_estimator()
+    est = nd.replace(
+        model=nd.model if model is None else model,
+        options=nd.options if options is None else options,
         suspension_P0=suspension_P0, continuous_suspension_P0=suspension_P0,
     )  # fmt: skip
     return est.run_record(traj, z, e, continuous=continuous)

@@ -13,14 +13,18 @@ Example:
     'ND EKF'
 """
 
+from collections.abc import Callable
+
 from ._base import AbstractEstimator
 from .kinematic import KINEMATIC
-from .linear_stochastic import LS
-from .nd_static import ND_STATIC
-from .nd_thesis import ND_THESIS
-from .nonlinear_deterministic import ND
+from .linear_stochastic import ls_estimator
+from .nd_static import nd_static_estimator
+from .nd_thesis import nd_thesis_estimator
+from .nonlinear_deterministic import nd_estimator
 
-_REGISTRY: dict[str, AbstractEstimator] = {}
+# name -> estimator, or a factory of the package's own estimators, called on first use
+# (building their models at import would start JAX's backend).
+_REGISTRY: dict[str, AbstractEstimator | Callable[[], AbstractEstimator]] = {}
 
 
 def register_estimator(estimator: AbstractEstimator, *, replace: bool = False) -> AbstractEstimator:
@@ -43,7 +47,7 @@ def register_estimator(estimator: AbstractEstimator, *, replace: bool = False) -
         raise ValueError(
             f"an estimator name must be a non-empty word without commas, got {name!r}."
         )
-    if name in _REGISTRY and not replace and _REGISTRY[name] is not estimator:
+    if name in _REGISTRY and not replace and _resolve(name) is not estimator:
         raise ValueError(
             f"an estimator named {name!r} is registered already; give yours another name "
             "(estimator.replace(name=...)) or pass replace=True."
@@ -61,12 +65,19 @@ def get_estimator(name: str | AbstractEstimator) -> AbstractEstimator:
     if isinstance(name, AbstractEstimator):
         return name
     try:
-        return _REGISTRY[name]
+        return _resolve(name)
     except (KeyError, TypeError):
         raise ValueError(
             f"unknown estimator(s) [{name!r}]; choose from {list(_REGISTRY)} (or register "
             "yours with register_estimator)."
         ) from None
+
+
+def _resolve(name: str) -> AbstractEstimator:
+    entry = _REGISTRY[name]
+    if not isinstance(entry, AbstractEstimator):
+        entry = _REGISTRY[name] = entry()
+    return entry
 
 
 def get_estimators(names) -> tuple[AbstractEstimator, ...]:
@@ -94,5 +105,10 @@ def estimator_names() -> tuple[str, ...]:
     return tuple(_REGISTRY)
 
 
-for _estimator in (KINEMATIC, LS, ND, ND_THESIS, ND_STATIC):
-    register_estimator(_estimator)
+_REGISTRY.update(
+    kinematic=KINEMATIC,
+    ls=ls_estimator,
+    nd=nd_estimator,
+    nd_thesis=nd_thesis_estimator,
+    nd_static=nd_static_estimator,
+)
