@@ -182,10 +182,10 @@ def test_filter_choices_come_from_the_registry(tmp_path, capsys):
     base = ["tune", "--tune", "q", "--lr", "0", "--out", str(tmp_path)]
     assert main(base + ["--filter", "nd_static"]) == 2
     assert "--lr must be > 0" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exit_info:
-        main(base + ["--filter", "kinematic"])
-    assert exit_info.value.code == 2
-    assert "invalid choice: 'kinematic'" in capsys.readouterr().err
+    assert main(base + ["--filter", "kinematic"]) == 2
+    assert "--filter kinematic has no design model to tune" in capsys.readouterr().err
+    assert main(base + ["--filter", "ukf"]) == 2
+    assert "unknown estimator(s) ['ukf']" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

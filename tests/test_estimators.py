@@ -141,12 +141,12 @@ def test_cli_runs_registered_estimators(tmp_path, registered):
 
 
 def test_import_does_not_start_the_backend():
-    """Importing the package (registry included) leaves JAX's backend unstarted, so that
-    `vke montecarlo --devices K` can still set the CPU device count."""
+    """Importing the package (registry included) and building the CLI's parser leave JAX's
+    backend unstarted, so that `vke montecarlo --devices K` can still set the CPU device count."""
     import subprocess
     import sys
 
-    code = ("import vke_jax, vke_jax.cli; from jax._src import xla_bridge; "
-            "print(xla_bridge.backends_are_initialized())")  # fmt: skip
+    code = ("import vke_jax, vke_jax.cli; vke_jax.cli.build_parser(); "
+            "from jax._src import xla_bridge; print(xla_bridge.backends_are_initialized())")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False", out

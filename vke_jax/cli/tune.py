@@ -14,11 +14,6 @@ from ..workflows.tuning import INIT_KEYS, TUNE_TARGETS, run_tuning
 NAME = "tune"
 
 
-def _filter_choices() -> tuple[str, ...]:
-    # The registered estimators with a design model to tune, at parser-build time.
-    return tuple(n for n in estimator_names() if get_estimator(n).model is not None)
-
-
 def add_parser(subparsers) -> None:
     """Register `vke tune`."""
     p = subparsers.add_parser(
@@ -28,8 +23,9 @@ def add_parser(subparsers) -> None:
         "and tune the chosen leaves of a filter's design model (LS, ND, ...) with Adam "
         "through the whole filter. Writes params.json, report.json and tuning.png.",
     )
-    p.add_argument("--filter", choices=_filter_choices(), required=True,
-                   help="the registered filter estimator to tune")  # fmt: skip
+    p.add_argument("--filter", required=True,
+                   help="the registered filter estimator to tune (one with a design model: "
+                   f"from {', '.join(estimator_names())})")  # fmt: skip
     p.add_argument("--tune", required=True, type=_targets,
                    help=f"comma-separated targets from {', '.join(TUNE_TARGETS)}")  # fmt: skip
     p.add_argument("--loss", choices=("rmse", "nll", "nees"), default="rmse")
@@ -128,6 +124,11 @@ def _scales(text: str) -> dict[str, float]:
 
 
 def _check(args: argparse.Namespace) -> None:
+    # Checked here, not as argparse choices: building the estimators' models when the parser
+    # is built would start JAX's backend before `vke montecarlo --devices` can set it up.
+    if get_estimator(args.filter).model is None:
+        raise ValueError(f"--filter {args.filter} has no design model to tune; choose a filter "
+                         "estimator such as ls, nd or nd_static.")  # fmt: skip
     if not args.lr > 0:
         raise ValueError(f"--lr must be > 0, got {args.lr}.")
     if args.train_seeds < 1:
