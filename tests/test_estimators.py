@@ -147,6 +147,7 @@ def test_import_does_not_start_the_backend():
     import sys
 
     code = ("import vke_jax, vke_jax.cli; vke_jax.cli.build_parser(); "
-            "from jax._src import xla_bridge; print(xla_bridge.backends_are_initialized())")  # fmt: skip
+            "from jax._src import xla_bridge; "
+            "print(xla_bridge.backends_are_initialized())")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False", out
