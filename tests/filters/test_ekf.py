@@ -15,7 +15,12 @@ import pytest
 from helpers import ScalarModel, tree_allclose
 from jax.test_util import check_grads
 
+from vke_jax.filters._innovation import innovation_terms, masked_measurement
 from vke_jax.filters.ekf import AbstractDesignModel, FilterOptions, run_filter, update
+from vke_jax.filters.models.nonlinear_deterministic import (
+    NonlinearDeterministicModel,
+    nd_initial_state,
+)
 
 TOL = 1e-9
 
@@ -200,6 +205,31 @@ def test_missing_entries_are_skipped(model):
     assert ref["count"].min() == 0 and ref["count"].max() == 2
     assert_matches(result, ref)
     assert float(result.loglik[5]) == 0.0 and float(result.nis[5]) == 0.0
+
+
+def test_masked_measurement_takes_missing_entries_out(model):
+    x, u, P = jnp.asarray(X0), jnp.array([0.7]), jnp.asarray(P0)
+    z = jnp.array([jnp.nan, 1.0])
+    R = np.asarray(model.R)
+    meas = masked_measurement(model, x, u, z)
+    assert np.all(np.asarray(meas.H[0]) == 0.0) and float(meas.innovation[0]) == 0.0
+    np.testing.assert_array_equal(meas.R, np.diag([1.0, R[1, 1]]))
+    # The continuous-time filter's density: R dt on the measured block, still a unit entry.
+    density = masked_measurement(model, x, u, z, interval=0.01)
+    np.testing.assert_allclose(density.R, np.diag([1.0, R[1, 1] * 0.01]), rtol=1e-15)
+    # `update` reports exactly the shared innovation terms of its prior.
+    _, info = innovation_terms(P, meas)
+    assert tree_allclose(update(model, x, P, z, u)[2], info, rtol=0, atol=0)
+
+
+def test_input_jacobian_in_one_pass_or_two_agree():
+    # The ND model measures its wheel-speed inputs: D = dh/du enters R.
+    model = NonlinearDeterministicModel()
+    x, _ = nd_initial_state(0.5)
+    u, z = jnp.array([0.02, 75.0, 76.0]), jnp.array([0.01, jnp.nan, 0.3])
+    joint = masked_measurement(model, x, u, z)
+    separate = masked_measurement(model, x, u, z, joint_input_pass=False)
+    assert tree_allclose(joint, separate, rtol=1e-13, atol=0)
 
 
 def test_first_sample_is_an_update_without_prediction(model, data, plain):

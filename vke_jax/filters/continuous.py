@@ -59,14 +59,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._linalg import (
-    cho_solve_unrolled,
-    cholesky_unrolled,
-    logdet_from_cholesky,
-    spd_inverse_unrolled,
-    symmetrize,
-)
+from .._linalg import cho_solve_unrolled, cholesky_unrolled, spd_inverse_unrolled, symmetrize
+from .._solver_stats import save_at, solve_statistics
 from .._types import Array, ArrayLike, Bool, Float, Int, ScalarLike
+from ._innovation import gain, innovation_terms, is_healthy, masked_measurement, output_moments
 from .ekf import AbstractDesignModel, FilterResult, _check_run_inputs
 
 FORMS = ("covariance", "information")
@@ -202,41 +198,18 @@ def _error_norm(error):
     return jnp.max(jnp.stack([leaf_max(leaf) for leaf in jax.tree.leaves(error)]))
 
 
-def _step_time(t, y, args):
-    # Module-level (not a lambda) so diffeqsolve's cache does not recompile per call.
-    return t
-
-
 def _pieces(model, x, u_dyn, u_meas, z, dt):
-    """f, A, G, masked innovation, masked H and the masked density Rc on one interval."""
-    present = jnp.isfinite(z)
-    mask = present.astype(x.dtype)
-    pair = mask[:, None] * mask[None, :]
+    """f, A, G on one interval and its masked measurement with the density Rc = R dt."""
     fx = model.dynamics(x, u_dyn)
     A = jax.jacfwd(model.dynamics)(x, u_dyn)
     L = model.noise_input(x, u_dyn)
     G = L @ model.process_noise() @ L.T
-    R = model.measurement_noise()
     Sigma_u = model.input_noise()
     if Sigma_u is not None:
         B = jax.jacfwd(model.dynamics, argnums=1)(x, u_dyn)
         G = G + dt * (B @ Sigma_u @ B.T)
-        D = jax.jacfwd(model.measurement, argnums=1)(x, u_meas)
-        R = R + D @ Sigma_u @ D.T
-    # A missing entry: zero H row and innovation, a unit decoupled Rc entry (no information).
-    Rc = (R * dt) * pair + jnp.diag(1.0 - mask)
-    innovation = (jnp.where(present, z, 0.0) - model.measurement(x, u_meas)) * mask
-    H = jax.jacfwd(model.measurement)(x, u_meas) * mask[:, None]
-    return fx, A, G, innovation, H, Rc
-
-
-def _healthy(model, x, P):
-    return (
-        jnp.all(jnp.isfinite(x))
-        & jnp.all(jnp.isfinite(P))
-        & jnp.all(jnp.diagonal(P) > 0)
-        & model.is_plausible(x)
-    )
+    meas = masked_measurement(model, x, u_meas, z, interval=dt, joint_input_pass=False)
+    return fx, A, G, meas
 
 
 def _vector_field(t, y, args):
@@ -247,17 +220,18 @@ def _vector_field(t, y, args):
     j = jnp.clip(jnp.searchsorted(ts, t, side="left"), 1, ts.shape[0] - 1)
     dt = ts[j] - ts[j - 1]
     x, M = y[:n], y[n:].reshape(n, n)
-    fx, A, G, innovation, H, Rc = _pieces(model, x, us[j - 1], us[j], zs[j], dt)
+    fx, A, G, meas = _pieces(model, x, us[j - 1], us[j], zs[j], dt)
+    innovation, H, Rc = meas.innovation, meas.H, meas.R
     chol_R = cholesky_unrolled(Rc)
     if form == "covariance":
         P = M
-        K = cho_solve_unrolled(chol_R, H @ P).T
+        K = gain(chol_R, H, P)
         x_dot = fx + K @ innovation
         AP = A @ P
         M_dot = symmetrize(AP + AP.T + G - K @ Rc @ K.T)
-        healthy = _healthy(model, x, P)
+        healthy = is_healthy(model, x, P)
     else:
-        # M = scale * Y, scale_ij = s_i s_j with s = sqrt(diag P0) (see run_continuous_filter).
+        # M = scale * Y, scale_ij = s_i s_j with s = sqrt(diag P0) (see `_solve`).
         Y = M / scale
         chol_Y = cholesky_unrolled(Y)
         x_dot = (
@@ -269,13 +243,81 @@ def _vector_field(t, y, args):
         YA = Y @ A
         Y_dot = -YA - YA.T - Y @ G @ Y + H.T @ cho_solve_unrolled(chol_R, H)
         M_dot = symmetrize(Y_dot * scale)
-        healthy = _healthy(model, x, Y) & jnp.all(jnp.isfinite(chol_Y))
+        healthy = is_healthy(model, x, Y) & jnp.all(jnp.isfinite(chol_Y))
     dy = jnp.concatenate([x_dot, M_dot.reshape(-1)])
     # A stage outside the model's range (an explicit step overshooting the start transient)
     # gets an infinite derivative: the step's error is infinite and the controller rejects
     # it and retries smaller. A run that truly diverges then exhausts max_steps and is
     # reported as failed (see `check_solves`), never as NaNs.
     return jnp.where(healthy, dy, jnp.inf)
+
+
+def _solve(model, x0, P0, ts, us, zs, *, rtol, atol, solver, form, max_steps, record_steps):
+    """The diffrax solve of [x_hat, vec(M)] over the record; (solution, scale of M)."""
+    n, T = x0.shape[0], ts.shape[0]
+    # The information form integrates Y = P^-1 normalised by the prior, M_ij = s_i s_j Y_ij
+    # with s = sqrt(diag P0) (M0 = the inverse correlation, I for a diagonal P0): the
+    # absolute tolerance then means "relative to the prior's information", not 8e-4 against
+    # a Y of 1e-6 (which left the start uncontrolled and let Y turn indefinite).
+    s = jnp.sqrt(jnp.diagonal(P0))
+    scale = jnp.outer(s, s) if form == "information" else jnp.ones((n, n), P0.dtype)
+    M0 = P0 if form == "covariance" else spd_inverse_unrolled(P0) * scale
+    y0 = jnp.concatenate([x0, symmetrize(M0).reshape(-1)])
+    controller = diffrax.ClipStepSizeController(
+        diffrax.PIDController(rtol=rtol, atol=atol, norm=_error_norm),
+        jump_ts=ts[1:-1] if T > 2 else None,
+    )
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_vector_field),
+        diffrax.Dopri5() if solver is None else solver,
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=None,
+        y0=y0,
+        args=(model, ts, us, zs, form, scale),
+        saveat=save_at(ts, record_steps=record_steps),
+        stepsize_controller=controller,
+        max_steps=max_steps,
+        throw=False,
+    )
+    return sol, scale
+
+
+def _covariances(Ms, form, scale):
+    """P at the samples from the saved M (the information form inverts, NaN where M is not
+    finite)."""
+    if form == "covariance":
+        return jax.vmap(symmetrize)(Ms)
+    n = Ms.shape[-1]
+    finite = jnp.all(jnp.isfinite(Ms), axis=(1, 2))
+    safe = jnp.where(finite[:, None, None], Ms, jnp.eye(n, dtype=Ms.dtype))
+    return jnp.where(
+        finite[:, None, None], jax.vmap(lambda M: spd_inverse_unrolled(M) * scale)(safe), jnp.nan
+    )
+
+
+def _hold_last_good(model, xs, Ps, x0, P0, success):
+    """(xs, Ps) held at the last good estimate from the first unhealthy sample on (the prior
+    if none), with (diverged, diverged_index) as `FilterResult` reports them."""
+    T = xs.shape[0]
+    healthy = jax.vmap(lambda x, P: is_healthy(model, x, P))(xs, Ps)
+    first_bad = jnp.where(jnp.all(healthy), T, jnp.argmin(healthy)).astype(jnp.int32)
+    diverged = ~success | (first_bad < T)
+    keep = jnp.arange(T, dtype=jnp.int32) < first_bad
+    last = jnp.maximum(first_bad - 1, 0)
+    x_good = jnp.where(first_bad > 0, xs[last], x0)
+    P_good = jnp.where(first_bad > 0, Ps[last], P0)
+    xs = jnp.where(keep[:, None], xs, x_good)
+    Ps = jnp.where(keep[:, None, None], Ps, P_good)
+    index = jnp.where(diverged, jnp.minimum(first_bad, T - 1), T).astype(jnp.int32)
+    return xs, Ps, diverged, index
+
+
+def _at_sample(model, x, P, u, z):
+    """Outputs with their std, and the residual's innovation terms, at one sample."""
+    y, y_std = output_moments(model, x, P, u)
+    _, info = innovation_terms(P, masked_measurement(model, x, u, z, joint_input_pass=False))
+    return y, y_std, info
 
 
 def run_continuous_filter(
@@ -335,81 +377,17 @@ def run_continuous_filter(
     us = jnp.asarray(us, float)
     zs = jnp.asarray(zs, float)
     n, T = x0.shape[0], ts.shape[0]
-    solver = diffrax.Dopri5() if solver is None else solver
-
-    # The information form integrates Y = P^-1 normalised by the prior, M_ij = s_i s_j Y_ij
-    # with s = sqrt(diag P0) (M0 = the inverse correlation, I for a diagonal P0): the
-    # absolute tolerance then means "relative to the prior's information", not 8e-4 against
-    # a Y of 1e-6 (which left the start uncontrolled and let Y turn indefinite).
-    s = jnp.sqrt(jnp.diagonal(P0))
-    scale = jnp.outer(s, s) if form == "information" else jnp.ones((n, n), P0.dtype)
-    M0 = P0 if form == "covariance" else spd_inverse_unrolled(P0) * scale
-    y0 = jnp.concatenate([x0, symmetrize(M0).reshape(-1)])
-    controller = diffrax.ClipStepSizeController(
-        diffrax.PIDController(rtol=rtol, atol=atol, norm=_error_norm),
-        jump_ts=ts[1:-1] if T > 2 else None,
-    )
-    subs = [diffrax.SubSaveAt(ts=ts)]
-    if record_steps:
-        subs.append(diffrax.SubSaveAt(steps=True, fn=_step_time))
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_vector_field),
-        solver,
-        t0=ts[0],
-        t1=ts[-1],
-        dt0=None,
-        y0=y0,
-        args=(model, ts, us, zs, form, scale),
-        saveat=diffrax.SaveAt(subs=subs),
-        stepsize_controller=controller,
-        max_steps=max_steps,
-        throw=False,
-    )
+    sol, scale = _solve(
+        model, x0, P0, ts, us, zs, rtol=rtol, atol=atol, solver=solver, form=form,
+        max_steps=max_steps, record_steps=record_steps,
+    )  # fmt: skip
     ys = sol.ys[0]
-    xs, Ms = ys[:, :n], ys[:, n:].reshape(T, n, n)
-    if form == "covariance":
-        Ps = jax.vmap(symmetrize)(Ms)
-    else:
-        finite = jnp.all(jnp.isfinite(Ms), axis=(1, 2))
-        safe = jnp.where(finite[:, None, None], Ms, jnp.eye(n, dtype=Ms.dtype))
-        Ps = jnp.where(
-            finite[:, None, None],
-            jax.vmap(lambda M: spd_inverse_unrolled(M) * scale)(safe),
-            jnp.nan,
-        )
-
-    healthy = jax.vmap(lambda x, P: _healthy(model, x, P))(xs, Ps)
-    success = sol.result == diffrax.RESULTS.successful
-    first_bad = jnp.where(jnp.all(healthy), T, jnp.argmin(healthy)).astype(jnp.int32)
-    diverged = ~success | (first_bad < T)
-    # From the first bad sample on, hold the last good estimate (the prior if none).
-    keep = jnp.arange(T, dtype=jnp.int32) < first_bad
-    last = jnp.maximum(first_bad - 1, 0)
-    x_good = jnp.where(first_bad > 0, xs[last], x0)
-    P_good = jnp.where(first_bad > 0, Ps[last], P0)
-    xs = jnp.where(keep[:, None], xs, x_good)
-    Ps = jnp.where(keep[:, None, None], Ps, P_good)
-
-    def emit(x, P, u, z):
-        y = model.outputs(x, u)
-        J = jax.jacfwd(model.outputs)(x, u)
-        y_std = jnp.sqrt(jnp.maximum(jnp.einsum("kn,nm,km->k", J, P, J), 0.0))
-        present = jnp.isfinite(z)
-        mask = present.astype(x.dtype)
-        R = model.measurement_noise()
-        Sigma_u = model.input_noise()
-        if Sigma_u is not None:
-            D = jax.jacfwd(model.measurement, argnums=1)(x, u)
-            R = R + D @ Sigma_u @ D.T
-        H = jax.jacfwd(model.measurement)(x, u) * mask[:, None]
-        S = symmetrize(H @ P @ H.T + R * (mask[:, None] * mask[None, :]) + jnp.diag(1.0 - mask))
-        innov = (jnp.where(present, z, 0.0) - model.measurement(x, u)) * mask
-        chol = cholesky_unrolled(S)
-        nis = innov @ cho_solve_unrolled(chol, innov[:, None])[:, 0]
-        loglik = -0.5 * (nis + logdet_from_cholesky(chol) + jnp.sum(mask) * jnp.log(2.0 * jnp.pi))
-        return y, y_std, innov, S, loglik, nis, jnp.sum(present.astype(jnp.int32))
-
-    y, y_std, innov, S, loglik, nis, count = jax.vmap(emit)(xs, Ps, us, zs)
+    solved = solve_statistics(sol, ts[0], ts[-1], record_steps=record_steps, skip_slivers=True)
+    xs, Ps, diverged, diverged_index = _hold_last_good(
+        model, ys[:, :n], _covariances(ys[:, n:].reshape(T, n, n), form, scale), x0, P0,
+        solved.success,
+    )  # fmt: skip
+    y, y_std, info = jax.vmap(lambda x, P, u, z: _at_sample(model, x, P, u, z))(xs, Ps, us, zs)
     result = FilterResult(
         ts=ts,
         x=xs,
@@ -417,37 +395,15 @@ def run_continuous_filter(
         P=Ps if full_covariance else None,
         outputs=y,
         outputs_std=y_std,
-        innovation=innov,
-        innovation_cov=S,
-        loglik=loglik,
-        nis=nis,
-        num_measured=count,
+        innovation=info.innovation,
+        innovation_cov=info.innovation_cov,
+        loglik=info.loglik,
+        nis=info.nis,
+        num_measured=info.num_measured,
         diverged=diverged,
-        diverged_index=jnp.where(diverged, jnp.minimum(first_bad, T - 1), T).astype(jnp.int32),
+        diverged_index=diverged_index,
     )
-    num_accepted = sol.stats["num_accepted_steps"]
-    if record_steps:
-        ends = sol.ys[1]
-        sizes = ends - jnp.concatenate([ts[:1], ends[:-1]])
-        # A step clipped to end a hair before a sample time leaves a sliver of a few ulp of t
-        # (the jump restarts at nextafter): rounding, not the solver's choice; not counted.
-        sliver = sizes <= 16.0 * jnp.finfo(sizes.dtype).eps * jnp.abs(ends)
-        min_step = jnp.min(jnp.where(jnp.isfinite(sizes) & ~sliver, sizes, jnp.inf))
-        t_end = jnp.max(jnp.where(jnp.isfinite(ends), ends, ts[0]))
-    else:
-        min_step = jnp.full((), jnp.nan)
-        t_end = jnp.where(success, ts[-1], jnp.nan)
-    stats = ContinuousStats(
-        num_steps=sol.stats["num_steps"],
-        num_accepted=num_accepted,
-        num_rejected=sol.stats["num_rejected_steps"],
-        min_step=min_step,
-        mean_step=(t_end - ts[0]) / jnp.maximum(num_accepted, 1),
-        t_end=t_end,
-        success=success,
-        result=jnp.asarray(sol.result._value, jnp.int32),
-    )
-    return result, stats
+    return result, ContinuousStats(**solved._asdict())
 
 
 def summarize_stats(stats: ContinuousStats) -> dict:

@@ -31,8 +31,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import check_covariance, check_finite, is_concrete
-from .._linalg import cho_solve_unrolled, cholesky_unrolled, logdet_from_cholesky, symmetrize
+from .._linalg import symmetrize
 from .._types import Array, ArrayLike, Bool, Float, Int
+from ._innovation import (
+    MaskedMeasurement,
+    UpdateInfo,
+    gain,
+    innovation_covariance,
+    innovation_terms,
+    is_healthy,
+    masked_measurement,
+    output_moments,
+    relinearise,
+    value_and_jacobian,
+)
 from .constraints import truncate
 
 
@@ -241,21 +253,6 @@ def _rk4(f, x, h, k1):
     return x + (h / 6.0) * acc
 
 
-def _value_and_jacobian(fn, argnums, *args):
-    """(fn(*args), its Jacobians w.r.t. `argnums`) from one forward-mode pass.
-
-    The value comes out of the same pass as the Jacobian (`has_aux`), so the traced program
-    holds fn once rather than twice.
-    """
-
-    def twice(*a):
-        value = fn(*a)
-        return value, value
-
-    jac, value = jax.jacfwd(twice, argnums=argnums, has_aux=True)(*args)
-    return value, jac
-
-
 def predict(
     model: AbstractDesignModel,
     x: Float[Array, " n"],
@@ -282,9 +279,9 @@ def predict(
     def one(carry, _):
         x, P = carry
         if Sigma_u is None:
-            k1, A = _value_and_jacobian(model.dynamics, 0, x, u)
+            k1, A = value_and_jacobian(model.dynamics, 0, x, u)
         else:
-            k1, (A, B) = _value_and_jacobian(model.dynamics, (0, 1), x, u)
+            k1, (A, B) = value_and_jacobian(model.dynamics, (0, 1), x, u)
         L = model.noise_input(x, u)
         G = L @ Q @ L.T
         Ah = A * h
@@ -305,16 +302,6 @@ def predict(
     return x, P
 
 
-class UpdateInfo(NamedTuple):
-    """What the measurement update reports: innovation, S, log-likelihood, NIS, count."""
-
-    innovation: Array
-    innovation_cov: Array
-    loglik: Array
-    nis: Array
-    num_measured: Array
-
-
 def split_weights(splits: int, ratio: float) -> np.ndarray:
     """Information fractions beta_j (summing to 1) of a split update, growing by `ratio`.
 
@@ -327,65 +314,38 @@ def split_weights(splits: int, ratio: float) -> np.ndarray:
 
 
 class _Prior(NamedTuple):
-    """What every way of assimilating one sample shares: the masked measurement and R, the
-    prior linearisation with its gain K, and what the update reports."""
+    """What every way of assimilating one sample shares: the masked measurement linearised
+    at the prior, its gain K, and what the update reports."""
 
-    z_filled: Array
-    mask: Array
-    measured: Array
-    R_eff: Array
-    y: Array
-    H: Array
+    meas: MaskedMeasurement
     K: Array
     info: UpdateInfo
 
 
 def _prior_terms(model, x, P, z, u) -> _Prior:
-    present = jnp.isfinite(z)
-    mask = present.astype(x.dtype)
-    pair = mask[:, None] * mask[None, :]
-    R = model.measurement_noise()
-    Sigma_u = model.input_noise()
-    if Sigma_u is None:
-        z_lin, H = _value_and_jacobian(model.measurement, 0, x, u)
-    else:
-        z_lin, (H, D) = _value_and_jacobian(model.measurement, (0, 1), x, u)
-        R = R + D @ Sigma_u @ D.T
-    # A missing row gets a zero H row, a unit, decoupled S entry and a zero innovation: it
-    # then contributes nothing to the gain, the NIS or the log-likelihood.
-    R_eff = R * pair + jnp.diag(1.0 - mask)
-    z_filled = jnp.where(present, z, 0.0)
-    y, H = (z_filled - z_lin) * mask, H * mask[:, None]
-    S, chol, K = _gain(P, H, R_eff)
-    white = cho_solve_unrolled(chol, y[:, None])[:, 0]
-    nis = y @ white
-    count = jnp.sum(mask)
-    loglik = -0.5 * (nis + logdet_from_cholesky(chol) + count * jnp.log(2.0 * jnp.pi))
-    info = UpdateInfo(y, S, loglik, nis, jnp.sum(present.astype(jnp.int32)))
-    return _Prior(z_filled, mask, jnp.any(present), R_eff, y, H, K, info)
+    meas = masked_measurement(model, x, u, z)
+    chol, info = innovation_terms(P, meas)
+    return _Prior(meas, gain(chol, meas.H, P), info)
 
 
 def _gain(P, H, R):
-    S = symmetrize(H @ P @ H.T + R)
-    chol = cholesky_unrolled(S)
-    return S, chol, cho_solve_unrolled(chol, H @ P).T
+    return gain(innovation_covariance(P, H, R)[1], H, P)
 
 
 def _assimilate(model, x, P, u, prior: _Prior, *, iterations, splits, split_ratio, bounds):
     """(x, P) after assimilating the sample described by `prior` (see `update`)."""
     eye = jnp.eye(x.shape[0], dtype=x.dtype)
 
-    def linearise(x_lin):
-        z_lin, H = _value_and_jacobian(model.measurement, 0, x_lin, u)
-        return (prior.z_filled - z_lin) * prior.mask, H * prior.mask[:, None]
+    meas = prior.meas
+    measured = jnp.any(meas.present)
 
     def sub_update(x, P, R_sub, y, H, K):
         # (y, H, K): the linearisation at x and its gain for R_sub.
         x_ref = x
         for i in range(iterations):
             if i > 0:
-                y, H = linearise(x)
-                _, _, K = _gain(P, H, R_sub)
+                y, H = relinearise(model, x, u, meas)
+                K = _gain(P, H, R_sub)
             x = x_ref + K @ (y - H @ (x_ref - x))
         IKH = eye - K @ H
         P = symmetrize(IKH @ P @ IKH.T + K @ R_sub @ K.T)
@@ -394,19 +354,19 @@ def _assimilate(model, x, P, u, prior: _Prior, *, iterations, splits, split_rati
         # Only after a real update: a sample with nothing measured leaves (x, P) as they are,
         # so the constraint is not applied twice (e.g. at a chunk seam of `logs.estimate`).
         x_c, P_c = truncate(x, P, *bounds)
-        return jnp.where(prior.measured, x_c, x), jnp.where(prior.measured, P_c, P)
+        return jnp.where(measured, x_c, x), jnp.where(measured, P_c, P)
 
     if splits == 1:
         # The prior's gain, not a second one: inside the split-start branch XLA could not
         # share it with `_prior_terms`.
-        return sub_update(x, P, prior.R_eff, prior.y, prior.H, prior.K)
+        return sub_update(x, P, meas.R, meas.innovation, meas.H, prior.K)
 
     # A scan, not an unrolled loop: the compiled program stays the size of one update.
     def body(carry, beta):
         x, P = carry
-        R_sub = prior.R_eff / beta
-        y, H = linearise(x)
-        return sub_update(x, P, R_sub, y, H, _gain(P, H, R_sub)[2]), None
+        R_sub = meas.R / beta
+        y, H = relinearise(model, x, u, meas)
+        return sub_update(x, P, R_sub, y, H, _gain(P, H, R_sub)), None
 
     weights = jnp.asarray(split_weights(splits, split_ratio), dtype=x.dtype)
     (x, P), _ = jax.lax.scan(body, (x, P), weights)
@@ -605,24 +565,17 @@ def step(
             lambda: assimilate(options.splits),
             lambda: assimilate(1),
         )
-    healthy = (
-        jnp.all(jnp.isfinite(x_post))
-        & jnp.all(jnp.isfinite(P_post))
-        & jnp.all(jnp.diagonal(P_post) > 0)
-        & model.is_plausible(x_post)
-    )
+    healthy = is_healthy(model, x_post, P_post)
     newly = ~state.diverged & ~healthy
     diverged = state.diverged | ~healthy
     x_out = jnp.where(diverged, state.x, x_post)
     P_out = jnp.where(diverged, state.P, P_post)
-    y = model.outputs(x_out, u)
-    J = jax.jacfwd(model.outputs)(x_out, u)
-    y_var = jnp.einsum("kn,nm,km->k", J, P_out, J)
+    y, y_std = output_moments(model, x_out, P_out, u)
     new_state = FilterState(
         x_out, P_out, t, u, state.index + 1, diverged,
         jnp.where(newly, state.index, state.diverged_index),
     )  # fmt: skip
-    return new_state, StepOutput(x_out, P_out, y, jnp.sqrt(jnp.maximum(y_var, 0.0)), prior.info)
+    return new_state, StepOutput(x_out, P_out, y, y_std, prior.info)
 
 
 def run_steps(

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import check_finite, is_concrete
+from .._solver_stats import save_at, solve_statistics
 from .._types import Array, ArrayLike, Bool, Float, Int, RealLike, ScalarLike
 from .body import (
     heave_pitch_accelerations,
@@ -193,12 +194,6 @@ def _check_x0(x0) -> None:
         )
 
 
-def _step_time(t, y, args):
-    # A module-level function, not a lambda: diffeqsolve's jit cache keys on it, and a fresh
-    # lambda per call would recompile every un-jitted `simulate` call.
-    return t
-
-
 def simulate(
     vehicle: VehicleParams,
     tire: BurckhardtParams,
@@ -262,9 +257,6 @@ def simulate(
     controller = diffrax.ClipStepSizeController(
         diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=jumps if jumps.size else None
     )
-    subs = [diffrax.SubSaveAt(ts=ts)]
-    if record_steps:
-        subs.append(diffrax.SubSaveAt(steps=True, fn=_step_time))
     args = (vehicle, tire, maneuver)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(plant_vector_field),
@@ -274,7 +266,7 @@ def simulate(
         dt0=None,
         y0=x0,
         args=args,
-        saveat=diffrax.SaveAt(subs=subs),
+        saveat=save_at(ts, record_steps=record_steps),
         stepsize_controller=controller,
         max_steps=max_steps,
         throw=throw,
@@ -284,24 +276,16 @@ def simulate(
     _, outputs = jax.vmap(plant_dynamics, in_axes=(0, 0, 0, 0, None, None))(
         states, *inputs, vehicle, tire
     )
-    num_accepted = sol.stats["num_accepted_steps"]
-    mean_step = (ts[-1] - ts[0]) / jnp.maximum(num_accepted, 1)
-    if record_steps:
-        step_ends = sol.ys[1]
-        starts = jnp.concatenate([ts[:1], step_ends[:-1]])
-        sizes = step_ends - starts
-        # Steps that end a hair before a jump time are clipped by the controller; they are
-        # reported like any other accepted step.
-        min_step = jnp.min(jnp.where(jnp.isfinite(sizes), sizes, jnp.inf))
-    else:
-        min_step = jnp.full((), jnp.nan)
+    # Steps that end a hair before a jump time are clipped by the controller; they are
+    # reported like any other accepted step.
+    solved = solve_statistics(sol, ts[0], ts[-1], record_steps=record_steps, mean_over_t1=True)
     stats = SolverStats(
-        num_steps=sol.stats["num_steps"],
-        num_accepted=num_accepted,
-        num_rejected=sol.stats["num_rejected_steps"],
-        min_step=min_step,
-        mean_step=mean_step,
-        success=sol.result == diffrax.RESULTS.successful,
+        num_steps=solved.num_steps,
+        num_accepted=solved.num_accepted,
+        num_rejected=solved.num_rejected,
+        min_step=solved.min_step,
+        mean_step=solved.mean_step,
+        success=solved.success,
     )
     return Trajectory(
         ts=ts,
