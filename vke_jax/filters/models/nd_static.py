@@ -21,13 +21,19 @@ The physics is the plant's own (`vehicle.body`, `vehicle.tire`).
 import jax.numpy as jnp
 import numpy as np
 
-from ..._checks import as_covariance
-from ..._types import ScalarLike
+from ..._types import Array, Float, ScalarLike
 from ...vehicle.body import heave_pitch_accelerations, normal_loads, planar_accelerations
 from ...vehicle.params import DEFAULT_R0, BurckhardtParams, VehicleParams
 from ...vehicle.tire import tire_forces
 from ..ekf import AbstractDesignModel
-from .nonlinear_deterministic import ND_BOUNDS, ND_MEASURED
+from .nonlinear_deterministic import (
+    ND_BOUNDS,
+    ND_INPUT_NAMES,
+    ND_MEASURED,
+    ND_MEASUREMENT_NAMES,
+    nd_noise,
+    wheel_speed_input_noise,
+)
 
 ND_STATIC_STATE_NAMES = ("vx", "vy", "r", "lam")
 ND_STATIC_OUTPUT_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr", "lam")
@@ -76,9 +82,9 @@ class NDStaticModel(AbstractDesignModel):
 
     vehicle: VehicleParams
     tire: BurckhardtParams
-    Q: jnp.ndarray
-    R: jnp.ndarray
-    wheel_speed_noise: jnp.ndarray | None
+    Q: Float[Array, "4 4"]
+    R: Float[Array, "3 3"]
+    wheel_speed_noise: Float[Array, "2 2"] | None
 
     def __init__(
         self,
@@ -92,17 +98,7 @@ class NDStaticModel(AbstractDesignModel):
     ):
         self.vehicle = VehicleParams() if vehicle is None else vehicle
         self.tire = BurckhardtParams() if tire is None else tire
-        Q = jnp.asarray(Q, float)
-        Q = Q * jnp.eye(4) if Q.ndim == 0 else as_covariance(Q, 4, "Q", definite=False)
-        if q_lambda is not None:
-            Q = Q.at[3, 3].set(q_lambda)
-        self.Q = as_covariance(Q, 4, "Q", definite=False)
-        self.R = as_covariance(R, 3, "R")
-        self.wheel_speed_noise = (
-            None
-            if wheel_speed_noise is None
-            else as_covariance(wheel_speed_noise, 2, "wheel_speed_noise", definite=False)
-        )
+        self.Q, self.R, self.wheel_speed_noise = nd_noise(4, Q, q_lambda, R, wheel_speed_noise)
 
     @property
     def state_names(self):
@@ -110,11 +106,11 @@ class NDStaticModel(AbstractDesignModel):
 
     @property
     def input_names(self):
-        return ("delta", "omega_f", "omega_r")
+        return ND_INPUT_NAMES
 
     @property
     def measurement_names(self):
-        return ("r", "ax", "ay")
+        return ND_MEASUREMENT_NAMES
 
     @property
     def output_names(self):
@@ -142,9 +138,7 @@ class NDStaticModel(AbstractDesignModel):
         return self.R
 
     def input_noise(self):
-        if self.wheel_speed_noise is None:
-            return None
-        return jnp.zeros((3, 3)).at[1:, 1:].set(self.wheel_speed_noise)
+        return wheel_speed_input_noise(self.wheel_speed_noise)
 
     def outputs(self, x, u):
         return jnp.stack([x[0], x[1], x[2], *self._forces(x, u), x[3]])

@@ -38,6 +38,42 @@ THESIS_LAMBDA0 = 1.1
 ND_BOUNDS = {"z_s": 0.2, "z_s_dot": 2.0, "theta": 0.2, "theta_dot": 2.0, "lam": (0.02, 1.5)}
 
 
+ND_INPUT_NAMES = ("delta", "omega_f", "omega_r")
+ND_MEASUREMENT_NAMES = ("r", "ax", "ay")
+
+
+def nd_noise(n: int, Q, q_lambda, R, wheel_speed_noise):
+    """The checked noise settings of an ND-family model (lambda its last of n states).
+
+    Args:
+        n: the number of states. Q: a scalar (times I(n)), an (n,) diagonal or (n, n).
+        q_lambda: Q[n-1, n-1], lambda's random-walk intensity [1/s], or None (keep Q's).
+        R: (3,) or (3, 3) covariance of [r, ax, ay]. wheel_speed_noise: (2,) or (2, 2)
+            covariance of the measured wheel speeds [rad^2/s^2], or None (exact inputs).
+
+    Returns:
+        (Q (n, n), R (3, 3), wheel_speed_noise (2, 2) or None).
+    """
+    Q = jnp.asarray(Q, float)
+    Q = Q * jnp.eye(n) if Q.ndim == 0 else as_covariance(Q, n, "Q", definite=False)
+    if q_lambda is not None:
+        Q = Q.at[n - 1, n - 1].set(q_lambda)
+    noise = (
+        None
+        if wheel_speed_noise is None
+        else as_covariance(wheel_speed_noise, 2, "wheel_speed_noise", definite=False)
+    )
+    return as_covariance(Q, n, "Q", definite=False), as_covariance(R, 3, "R"), noise
+
+
+def wheel_speed_input_noise(wheel_speed_noise):
+    """Covariance (3, 3) of the inputs [delta, omega_f, omega_r] (the steer angle taken as
+    exact), or None when the wheel speeds are exact too."""
+    if wheel_speed_noise is None:
+        return None
+    return jnp.zeros((3, 3)).at[1:, 1:].set(wheel_speed_noise)
+
+
 class NonlinearDeterministicModel(AbstractDesignModel):
     """The thesis' ND design model (8 states) with an optional process noise.
 
@@ -72,17 +108,7 @@ class NonlinearDeterministicModel(AbstractDesignModel):
     ):
         self.vehicle = VehicleParams() if vehicle is None else vehicle
         self.tire = BurckhardtParams() if tire is None else tire
-        Q = jnp.asarray(Q, float)
-        Q = Q * jnp.eye(8) if Q.ndim == 0 else as_covariance(Q, 8, "Q", definite=False)
-        if q_lambda is not None:
-            Q = Q.at[7, 7].set(q_lambda)
-        self.Q = as_covariance(Q, 8, "Q", definite=False)
-        self.R = as_covariance(R, 3, "R")
-        self.wheel_speed_noise = (
-            None
-            if wheel_speed_noise is None
-            else as_covariance(wheel_speed_noise, 2, "wheel_speed_noise", definite=False)
-        )
+        self.Q, self.R, self.wheel_speed_noise = nd_noise(8, Q, q_lambda, R, wheel_speed_noise)
 
     @property
     def state_names(self):
@@ -90,11 +116,11 @@ class NonlinearDeterministicModel(AbstractDesignModel):
 
     @property
     def input_names(self):
-        return ("delta", "omega_f", "omega_r")
+        return ND_INPUT_NAMES
 
     @property
     def measurement_names(self):
-        return ("r", "ax", "ay")
+        return ND_MEASUREMENT_NAMES
 
     @property
     def output_names(self):
@@ -132,10 +158,7 @@ class NonlinearDeterministicModel(AbstractDesignModel):
         return self.R
 
     def input_noise(self):
-        if self.wheel_speed_noise is None:
-            return None
-        # u2 = [delta, omega_f, omega_r]: the steer angle is taken as exact.
-        return jnp.zeros((3, 3)).at[1:, 1:].set(self.wheel_speed_noise)
+        return wheel_speed_input_noise(self.wheel_speed_noise)
 
     def outputs(self, x, u):
         _, _, forces = self._terms(x, u)
