@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import check_covariance, check_finite, is_concrete
+from .._checks import check_covariance, check_finite, check_increasing, is_concrete
 from .._linalg import symmetrize
 from .._types import Array, ArrayLike, Bool, Float, Int
 from ._innovation import (
@@ -430,9 +430,7 @@ def _check_run_inputs(model, x0, P0, ts, us, zs) -> None:
     if is_concrete(ts):
         t = np.asarray(ts, float)
         check_finite("ts", t)
-        if T > 1 and np.any(np.diff(t) <= 0):
-            i = int(np.argmax(np.diff(t) <= 0)) + 1
-            raise ValueError(f"ts must be strictly increasing; sample {i} (t = {t[i]}) is not.")
+        check_increasing("ts", t)
     check_finite("x0", x0)
     check_finite("inputs", us, what="Inputs may not be missing; interpolate them first.")
     check_covariance("P0", P0)

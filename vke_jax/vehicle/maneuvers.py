@@ -25,7 +25,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import check_finite, check_positive, is_concrete
+from .._checks import check_finite, check_increasing, check_positive, is_concrete
 from .._types import Array, ArrayLike, Float, ScalarLike
 
 
@@ -293,13 +293,11 @@ class TabulatedManeuver(AbstractManeuver):
                     raise ValueError(f"{name} has shape {shape}, expected {n} like times.")
             for name, value in columns.items():
                 check_finite(f"TabulatedManeuver.{name}", value)
-            steps = np.diff(np.asarray(times, float))
-            if np.any(steps <= 0):
-                row = int(np.argmax(steps <= 0)) + 1
-                raise ValueError(
-                    f"TabulatedManeuver.times must be strictly increasing; sample {row} "
-                    f"(t = {float(np.asarray(times)[row])}) does not increase."
-                )
+            check_increasing(
+                "TabulatedManeuver.times", times,
+                message=lambda i, t_i, _: "TabulatedManeuver.times must be strictly "
+                f"increasing; sample {i} (t = {t_i}) does not increase.",
+            )  # fmt: skip
             if lam is not None:
                 check_positive("TabulatedManeuver.lam", lam)
         self.times = jnp.asarray(times, float)

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import check_finite, is_concrete
+from .._checks import check_finite, check_increasing, is_concrete
 from .._solver_stats import save_at, solve_statistics
 from .._types import Array, ArrayLike, Bool, Float, Int, RealLike, ScalarLike
 from .body import (
@@ -168,13 +168,11 @@ def _check_ts(ts) -> None:
     check_finite("sample times", arr)
     if arr[0] < 0:
         raise ValueError(f"sample times must start at t >= 0, got {arr[0]}.")
-    steps = np.diff(arr)
-    if np.any(steps <= 0):
-        i = int(np.argmax(steps <= 0)) + 1
-        raise ValueError(
-            f"sample times must be strictly increasing; sample {i} (t = {arr[i]}) does not "
-            "increase. Pass sorted, distinct times."
-        )
+    check_increasing(
+        "sample times", arr,
+        message=lambda i, t_i, _: f"sample times must be strictly increasing; sample {i} "
+        f"(t = {t_i}) does not increase. Pass sorted, distinct times.",
+    )  # fmt: skip
 
 
 def _check_x0(x0) -> None:
