@@ -661,15 +661,17 @@ def run_filter(
         A `FilterResult`.
 
     Example:
-        >>> from vke_jax import NonlinearDeterministicModel, nd_initial_state
-        >>> model = NonlinearDeterministicModel()
-        >>> x0, P0 = nd_initial_state(0.1)
-        >>> ts = jnp.linspace(0.0, 0.01, 11)
-        >>> us = jnp.tile(jnp.array([0.0, 75.0, 75.0]), (11, 1))
-        >>> zs = jnp.zeros((11, 3))
-        >>> result = run_filter(model, x0, P0, ts, us, zs)
+        >>> import jax
+        >>> import vke_jax as vk
+        >>> traj = vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.ThesisManeuver(),
+        ...                    rate=100.0, duration=0.5)
+        >>> z = vk.sample_sensors(traj, key=jax.random.key(0))
+        >>> model = vk.LinearStochasticModel()
+        >>> us, zs = model.signals(traj.inputs[:, 0], traj.inputs[:, 1], z)
+        >>> x0, P0 = vk.ls_initial_state(0.1)
+        >>> result = run_filter(model, x0, P0, traj.ts, us, zs)
         >>> result.x.shape, bool(result.diverged)
-        ((11, 8), False)
+        ((51, 17), False)
     """
     options = FilterOptions() if options is None else options
     _check_run_inputs(model, x0, P0, ts, us, zs)
