@@ -21,19 +21,9 @@ The physics is the plant's own (`vehicle.body`, `vehicle.tire`).
 import jax.numpy as jnp
 import numpy as np
 
-from ..._types import Array, Float, ScalarLike
 from ...vehicle.body import heave_pitch_accelerations, normal_loads, planar_accelerations
-from ...vehicle.params import DEFAULT_R0, BurckhardtParams, VehicleParams
 from ...vehicle.tire import tire_forces
-from ..ekf import AbstractDesignModel
-from .nonlinear_deterministic import (
-    ND_BOUNDS,
-    ND_INPUT_NAMES,
-    ND_MEASURED,
-    ND_MEASUREMENT_NAMES,
-    nd_noise,
-    wheel_speed_input_noise,
-)
+from .nonlinear_deterministic import ND_BOUNDS, AbstractNDModel
 
 ND_STATIC_STATE_NAMES = ("vx", "vy", "r", "lam")
 ND_STATIC_OUTPUT_NAMES = ("vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr", "lam")
@@ -63,16 +53,10 @@ def static_forces(vx, vy, r, omega_f, omega_r, delta, lam, vehicle, tire):
     return unit[0] * Fzf, unit[1] * Fzf, unit[2] * Fzr, unit[3] * Fzr
 
 
-class NDStaticModel(AbstractDesignModel):
+class NDStaticModel(AbstractNDModel):
     """The ND design model with static load transfer (4 states) and optional process noise.
 
-    Attributes:
-        vehicle, tire: the parameters the filter believes (default: the true ones).
-        Q: (4, 4) process-noise spectral density. R: (3, 3) covariance of [r, ax, ay].
-        wheel_speed_noise: (2, 2) covariance of the measured wheel speeds, or None.
-
-    Args:
-        q_lambda: shortcut for Q[3, 3], the random-walk intensity of lambda [1/s].
+    Attributes and arguments: those of `AbstractNDModel`, with n = 4 (Q[3, 3] is lambda's).
 
     Example:
         >>> model = NDStaticModel(q_lambda=0.01)
@@ -80,68 +64,22 @@ class NDStaticModel(AbstractDesignModel):
         ('vx', 'vy', 'r', 'lam')
     """
 
-    vehicle: VehicleParams
-    tire: BurckhardtParams
-    Q: Float[Array, "4 4"]
-    R: Float[Array, "3 3"]
-    wheel_speed_noise: Float[Array, "2 2"] | None
-
-    def __init__(
-        self,
-        vehicle: VehicleParams | None = None,
-        tire: BurckhardtParams | None = None,
-        *,
-        Q=0.0,
-        q_lambda: ScalarLike | None = None,
-        R=tuple(DEFAULT_R0[i] for i in ND_MEASURED),
-        wheel_speed_noise=DEFAULT_R0[1:3],
-    ):
-        self.vehicle = VehicleParams() if vehicle is None else vehicle
-        self.tire = BurckhardtParams() if tire is None else tire
-        self.Q, self.R, self.wheel_speed_noise = nd_noise(4, Q, q_lambda, R, wheel_speed_noise)
-
     @property
     def state_names(self):
         return ND_STATIC_STATE_NAMES
 
     @property
-    def input_names(self):
-        return ND_INPUT_NAMES
-
-    @property
-    def measurement_names(self):
-        return ND_MEASUREMENT_NAMES
-
-    @property
     def output_names(self):
         return ND_STATIC_OUTPUT_NAMES
 
-    def _forces(self, x, u):
+    def forces(self, x, u):
         return static_forces(x[0], x[1], x[2], u[1], u[2], u[0], x[3], self.vehicle, self.tire)
 
     def dynamics(self, x, u):
         vx_dot, vy_dot, r_dot, _, _ = planar_accelerations(
-            x[0], x[1], x[2], u[0], self._forces(x, u), self.vehicle
+            x[0], x[1], x[2], u[0], self.forces(x, u), self.vehicle
         )
         return jnp.stack([vx_dot, vy_dot, r_dot, jnp.zeros_like(x[3])])
-
-    def measurement(self, x, u):
-        _, _, _, ax, ay = planar_accelerations(
-            x[0], x[1], x[2], u[0], self._forces(x, u), self.vehicle
-        )
-        return jnp.stack([x[2], ax, ay])
-
-    def process_noise(self):
-        return self.Q
-
-    def measurement_noise(self):
-        return self.R
-
-    def input_noise(self):
-        return wheel_speed_input_noise(self.wheel_speed_noise)
-
-    def outputs(self, x, u):
-        return jnp.stack([x[0], x[1], x[2], *self._forces(x, u), x[3]])
 
     def is_plausible(self, x):
         return (x[0] > 0.0) & (x[0] < 1e3) & (jnp.abs(x[1]) < 1e3) & (jnp.abs(x[3]) < 100.0)

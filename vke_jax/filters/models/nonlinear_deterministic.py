@@ -12,6 +12,8 @@ adds a random walk on lambda (and `Q=` any diagonal/matrix on the other states),
 the filter follow a change of road friction.
 """
 
+import abc
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -42,57 +44,28 @@ ND_INPUT_NAMES = ("delta", "omega_f", "omega_r")
 ND_MEASUREMENT_NAMES = ("r", "ax", "ay")
 
 
-def nd_noise(n: int, Q, q_lambda, R, wheel_speed_noise):
-    """The checked noise settings of an ND-family model (lambda its last of n states).
+class AbstractNDModel(AbstractDesignModel):
+    """The ND family: the plant's body and Burckhardt tires with the wheel speeds as inputs.
 
-    Args:
-        n: the number of states. Q: a scalar (times I(n)), an (n,) diagonal or (n, n).
-        q_lambda: Q[n-1, n-1], lambda's random-walk intensity [1/s], or None (keep Q's).
-        R: (3,) or (3, 3) covariance of [r, ax, ay]. wheel_speed_noise: (2,) or (2, 2)
-            covariance of the measured wheel speeds [rad^2/s^2], or None (exact inputs).
-
-    Returns:
-        (Q (n, n), R (3, 3), wheel_speed_noise (2, 2) or None).
-    """
-    Q = jnp.asarray(Q, float)
-    Q = Q * jnp.eye(n) if Q.ndim == 0 else as_covariance(Q, n, "Q", definite=False)
-    if q_lambda is not None:
-        Q = Q.at[n - 1, n - 1].set(q_lambda)
-    noise = (
-        None
-        if wheel_speed_noise is None
-        else as_covariance(wheel_speed_noise, 2, "wheel_speed_noise", definite=False)
-    )
-    return as_covariance(Q, n, "Q", definite=False), as_covariance(R, 3, "R"), noise
-
-
-def wheel_speed_input_noise(wheel_speed_noise):
-    """Covariance (3, 3) of the inputs [delta, omega_f, omega_r] (the steer angle taken as
-    exact), or None when the wheel speeds are exact too."""
-    if wheel_speed_noise is None:
-        return None
-    return jnp.zeros((3, 3)).at[1:, 1:].set(wheel_speed_noise)
-
-
-class NonlinearDeterministicModel(AbstractDesignModel):
-    """The thesis' ND design model (8 states) with an optional process noise.
+    Inputs u2 = [delta, omega_f_meas, omega_r_meas] (no brake torque; the wheel speeds
+    carry their sensor noise, the steer angle is taken as exact), measurements [r, ax, ay],
+    states starting [vx, vy, r] and ending with lambda. Concrete models give the states
+    (`state_names`), the tire forces at a state (`forces`) and the dynamics.
 
     Attributes:
         vehicle, tire: the parameters the filter believes (default: the true ones).
-        Q: (8, 8) process-noise spectral density (thesis: 0).
+        Q: (n, n) process-noise spectral density (thesis: 0).
         R: (3, 3) per-sample covariance of [r, ax, ay] (thesis: diag(1e-5, .01, .01)).
+        wheel_speed_noise: (2, 2) covariance of the measured wheel speeds [rad^2/s^2], or
+            None (exact inputs, as the thesis has them).
 
     Args:
-        q_lambda: shortcut for Q[7, 7], the random-walk intensity of lambda [1/s].
-
-    Example:
-        >>> model = NonlinearDeterministicModel(q_lambda=1e-3)
-        >>> x0, P0 = nd_initial_state(0.1)
+        q_lambda: shortcut for Q[n-1, n-1], the random-walk intensity of lambda [1/s].
     """
 
     vehicle: VehicleParams
     tire: BurckhardtParams
-    Q: Float[Array, "8 8"]
+    Q: Float[Array, "n n"]
     R: Float[Array, "3 3"]
     wheel_speed_noise: Float[Array, "2 2"] | None
 
@@ -106,13 +79,24 @@ class NonlinearDeterministicModel(AbstractDesignModel):
         R=tuple(DEFAULT_R0[i] for i in ND_MEASURED),
         wheel_speed_noise=DEFAULT_R0[1:3],
     ):
+        n = len(self.state_names)
         self.vehicle = VehicleParams() if vehicle is None else vehicle
         self.tire = BurckhardtParams() if tire is None else tire
-        self.Q, self.R, self.wheel_speed_noise = nd_noise(8, Q, q_lambda, R, wheel_speed_noise)
+        Q = jnp.asarray(Q, float)
+        Q = Q * jnp.eye(n) if Q.ndim == 0 else as_covariance(Q, n, "Q", definite=False)
+        if q_lambda is not None:
+            Q = Q.at[n - 1, n - 1].set(q_lambda)
+        self.Q = as_covariance(Q, n, "Q", definite=False)
+        self.R = as_covariance(R, 3, "R")
+        self.wheel_speed_noise = (
+            None
+            if wheel_speed_noise is None
+            else as_covariance(wheel_speed_noise, 2, "wheel_speed_noise", definite=False)
+        )
 
-    @property
-    def state_names(self):
-        return ND_STATE_NAMES
+    @abc.abstractmethod
+    def forces(self, x: Float[Array, " n"], u: Float[Array, " 3"]) -> tuple:
+        """The tire forces (Fxf, Fyf, Fxr, Fyr) [N] at state x and input u."""
 
     @property
     def input_names(self):
@@ -121,6 +105,49 @@ class NonlinearDeterministicModel(AbstractDesignModel):
     @property
     def measurement_names(self):
         return ND_MEASUREMENT_NAMES
+
+    def measurement(self, x, u):
+        _, _, _, ax, ay = planar_accelerations(
+            x[0], x[1], x[2], u[0], self.forces(x, u), self.vehicle
+        )
+        return jnp.stack([x[2], ax, ay])
+
+    def process_noise(self):
+        return self.Q
+
+    def measurement_noise(self):
+        return self.R
+
+    def input_noise(self):
+        if self.wheel_speed_noise is None:
+            return None
+        # u2 = [delta, omega_f, omega_r]: the steer angle is taken as exact.
+        return jnp.zeros((3, 3)).at[1:, 1:].set(self.wheel_speed_noise)
+
+    def outputs(self, x, u):
+        return jnp.stack([x[0], x[1], x[2], *self.forces(x, u), x[-1]])
+
+    def signals(
+        self, delta: Float[Array, " T"], Tb: Float[Array, " T"] | None, z: Float[Array, "T 5"]
+    ) -> tuple[Float[Array, "T 3"], Float[Array, "T 3"]]:
+        """Filter inputs u2 = [delta, omega_f_meas, omega_r_meas] and measurements
+        [r, ax, ay] from the 5-sensor record z; Tb is not used."""
+        return select_signals(self, sensor_record(delta, None, z))
+
+
+class NonlinearDeterministicModel(AbstractNDModel):
+    """The thesis' ND design model (8 states) with an optional process noise.
+
+    Attributes and arguments: those of `AbstractNDModel`, with n = 8 (Q[7, 7] is lambda's).
+
+    Example:
+        >>> model = NonlinearDeterministicModel(q_lambda=1e-3)
+        >>> x0, P0 = nd_initial_state(0.1)
+    """
+
+    @property
+    def state_names(self):
+        return ND_STATE_NAMES
 
     @property
     def output_names(self):
@@ -136,6 +163,9 @@ class NonlinearDeterministicModel(AbstractDesignModel):
         )
         return Sf, Sr, forces
 
+    def forces(self, x, u):
+        return self._terms(x, u)[2]
+
     def dynamics(self, x, u):
         Sf, Sr, forces = self._terms(x, u)
         vx_dot, vy_dot, r_dot, _, _ = planar_accelerations(
@@ -145,24 +175,6 @@ class NonlinearDeterministicModel(AbstractDesignModel):
         return jnp.stack(
             [vx_dot, vy_dot, r_dot, x[4], zs_ddot, x[6], theta_ddot, jnp.zeros_like(x[7])]
         )
-
-    def measurement(self, x, u):
-        _, _, forces = self._terms(x, u)
-        _, _, _, ax, ay = planar_accelerations(x[0], x[1], x[2], u[0], forces, self.vehicle)
-        return jnp.stack([x[2], ax, ay])
-
-    def process_noise(self):
-        return self.Q
-
-    def measurement_noise(self):
-        return self.R
-
-    def input_noise(self):
-        return wheel_speed_input_noise(self.wheel_speed_noise)
-
-    def outputs(self, x, u):
-        _, _, forces = self._terms(x, u)
-        return jnp.stack([x[0], x[1], x[2], *forces, x[7]])
 
     def is_plausible(self, x):
         # Far outside these the tire model is evaluated where it means nothing (negative
@@ -187,13 +199,6 @@ class NonlinearDeterministicModel(AbstractDesignModel):
         hi = np.array([np.inf] * 3 + [b["z_s"], b["z_s_dot"], b["theta"], b["theta_dot"]]
                       + [b["lam"][1]])  # fmt: skip
         return lo, hi
-
-    def signals(
-        self, delta: Float[Array, " T"], Tb: Float[Array, " T"] | None, z: Float[Array, "T 5"]
-    ) -> tuple[Float[Array, "T 3"], Float[Array, "T 3"]]:
-        """Filter inputs u2 = [delta, omega_f_meas, omega_r_meas] and measurements
-        [r, ax, ay] from the 5-sensor record z; Tb is not used."""
-        return select_signals(self, sensor_record(delta, None, z))
 
 
 def nd_initial_state(
