@@ -5,9 +5,8 @@ the continuous-time filter (`filters.continuous.ContinuousStats`). The filter co
 import the plant (which imports the simulator), so the shared piece lives here.
 """
 
-from typing import NamedTuple
-
 import diffrax
+import equinox as eqx
 import jax.numpy as jnp
 
 from ._types import Array, Bool, Float, Int
@@ -34,8 +33,9 @@ def save_at(ts: Float[Array, " T"], *, record_steps: bool) -> diffrax.SaveAt:
     return diffrax.SaveAt(subs=subs)
 
 
-class SolveStatistics(NamedTuple):
-    """What `solve_statistics` extracts from a diffrax solution.
+class SolveStatistics(eqx.Module):
+    """Step statistics and outcome of one adaptive solve (cf. the thesis' Table 3), as
+    `solve_statistics` extracts them from a diffrax solution.
 
     Attributes:
         num_steps: () steps attempted. num_accepted, num_rejected: () accepted / rejected.

@@ -60,36 +60,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._linalg import cho_solve_unrolled, cholesky_unrolled, spd_inverse_unrolled, symmetrize
-from .._solver_stats import save_at, solve_statistics
-from .._types import Array, ArrayLike, Bool, Float, Int, ScalarLike
+from .._solver_stats import SolveStatistics, save_at, solve_statistics
+from .._types import ArrayLike, Float, ScalarLike
 from ._innovation import gain, innovation_terms, is_healthy, masked_measurement, output_moments
 from .ekf import AbstractDesignModel, FilterResult, _check_run_inputs
 
 FORMS = ("covariance", "information")
 
 
-class ContinuousStats(eqx.Module):
-    """Step statistics and outcome of one continuous-time filter solve (cf. Table 3).
-
-    Attributes:
-        num_steps: steps attempted. num_accepted, num_rejected: accepted / rejected steps.
-        min_step, mean_step: smallest and mean accepted step [s] (min_step NaN when not
-            recorded; steps clipped at a sample time count like any other); the mean is
-            (t_end - t0) / num_accepted, as ode45's statistics give it.
-        t_end: the time the solve reached [s] (the final time on success; NaN for a
-            failed solve whose steps were not recorded).
-        success: whether the solve reached the final time.
-        result: diffrax's result code (0 = success); `failure_message` says what it means.
-    """
-
-    num_steps: Int[Array, ""]
-    num_accepted: Int[Array, ""]
-    num_rejected: Int[Array, ""]
-    min_step: Float[Array, ""]
-    mean_step: Float[Array, ""]
-    t_end: Float[Array, ""]
-    success: Bool[Array, ""]
-    result: Int[Array, ""]
+# The step statistics and outcome of one continuous-time filter solve (cf. Table 3): the
+# statistics every adaptive solve of the package reports (`_solver_stats.SolveStatistics`).
+# The mean step is (t_end - t0) / num_accepted, as ode45's statistics give it; steps clipped
+# a hair before a sample time are left out of min_step; `failure_message(result)` says what
+# a non-zero result code means.
+ContinuousStats = SolveStatistics
 
 
 class ContinuousOptions(eqx.Module):
@@ -403,7 +387,7 @@ def run_continuous_filter(
         diverged=diverged,
         diverged_index=diverged_index,
     )
-    return result, ContinuousStats(**solved._asdict())
+    return result, solved
 
 
 def summarize_stats(stats: ContinuousStats) -> dict:
