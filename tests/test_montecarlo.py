@@ -240,7 +240,7 @@ def test_compile_cache_is_bounded(monkeypatch):
 
 def test_program_estimators_options_and_leaves():
     """Filter estimators run with full covariances and no checkpointing; float leaves of the
-    design models become float64 arrays, integer leaves (ND-static's load_iterations) stay."""
+    design models become float64 arrays (the ND-static model's too)."""
     from vke_jax.estimators import get_estimator
     from vke_jax.workflows.montecarlo.program import program_estimators
 
@@ -251,7 +251,8 @@ def test_program_estimators_options_and_leaves():
     assert nd.options.splits == get_estimator("nd").options.splits
     leaves = jax.tree.leaves(nd.model)
     assert all(isinstance(a, np.ndarray) and a.dtype == np.float64 for a in leaves)
-    assert isinstance(nd_static.model.load_iterations, int)
+    leaves = jax.tree.leaves(nd_static.model)
+    assert all(isinstance(a, np.ndarray) and a.dtype == np.float64 for a in leaves)
     assert kin is get_estimator("kinematic")
 
 

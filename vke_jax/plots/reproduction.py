@@ -1,5 +1,7 @@
 """The reproduction's figures, equivalent to the thesis' Figures 3-22 (return Figures)."""
 
+from collections.abc import Sequence
+
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
@@ -91,7 +93,7 @@ def plot_velocity_estimates(traj, estimates) -> Figure:
     return _finish(fig)
 
 
-def plot_estimates(traj, truth, runs: dict, names, title) -> Figure:
+def plot_estimates(traj, truth, runs: Sequence[tuple], names, title) -> Figure:
     """True vs estimated quantities with +-2 sigma bands (thesis Figs. 7-22).
 
     Args:
