@@ -16,7 +16,6 @@ On the thesis manoeuvre (3 s at 1 kHz, 3001 samples; wall clock, float64, defaul
 
 Run:  python benchmarks/bench_estimators.py [--batch 16] [--seeds 8] [--repeats 5]
           [--estimators nd nd_static ls] [--offsets 0.1 0.3 0.5 1] [--json PATH]
-          [--static-iterations 0 4]  (nd_static variants with other load_iterations)
 """
 
 import argparse
@@ -24,7 +23,6 @@ import json
 import os
 import time
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -106,8 +104,6 @@ def main():
     parser.add_argument("--offsets", type=float, nargs="+", default=[0.1, 0.3, 0.5, 1.0])
     parser.add_argument("--rate", type=float, default=1000.0, help="sample rate [Hz]")
     parser.add_argument("--duration", type=float, default=3.0, help="record length [s]")
-    parser.add_argument("--static-iterations", type=int, nargs="*", default=[],
-                        help="add nd_static variants nd_static_kK, load_iterations K")  # fmt: skip
     parser.add_argument("--no-accuracy", action="store_true", help="time only")
     parser.add_argument("--json", metavar="PATH", help="write the results as JSON")
     args = parser.parse_args()
@@ -117,10 +113,6 @@ def main():
     traj = vke.simulate(vke.VehicleParams(), vke.BurckhardtParams(), vke.ThesisManeuver(),
                         rate=args.rate, duration=args.duration)  # fmt: skip
     ests = [vke.get_estimator(n) for n in args.estimators]
-    static = vke.get_estimator("nd_static")
-    for k in args.static_iterations:  # the fixed point's share of the cost and accuracy
-        model = eqx.tree_at(lambda m: m.load_iterations, static.model, k)
-        ests.append(static.replace(name=f"nd_static_k{k}", model=model))
     base = args.estimators[0]
     out = {"jax": jax.__version__, "platform": jax.devices()[0].platform,
            "cpus": os.cpu_count(), "rate": args.rate, "duration": args.duration,
