@@ -151,3 +151,18 @@ def test_import_does_not_start_the_backend():
             "print(xla_bridge.backends_are_initialized())")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False", out
+
+
+def test_a_record_of_the_wrong_width_is_refused(record):
+    # The package's own check (ValueError), or jaxtyping's on the (T, 5) annotation when the
+    # runtime type checking of the test suite gets there first (a TypeError).
+    traj, z = record
+    message = r"sensor record z must have shape \(T, 5\)|Expected type: .*T 5"
+    with pytest.raises((ValueError, TypeError), match=message):
+        vk.get_estimator("nd").run_record(traj, z[:, :4], 0.5)
+    with pytest.raises((ValueError, TypeError), match=message):
+        jax.jit(lambda zz: vk.run_nd(traj, zz, 0.5))(z[:, :4])
+    from vke_jax.filters.models._record import sensor_record
+
+    with pytest.raises(ValueError, match=r"sensor record z must have shape \(T, 5\)"):
+        sensor_record(traj.inputs[:, 0], None, z[:, :4])

@@ -152,3 +152,12 @@ def test_default_nd_starts_from_the_thesis_prior():
     _, P0 = nd_initial_state(0.5, suspension_P0=DEFAULT_ND_SUSPENSION_P0)
     np.testing.assert_array_equal(np.asarray(P0), 1e6 * np.eye(8))
     assert DEFAULT_ND_OPTIONS.constrain
+
+
+def test_offsets_are_checked_before_any_work():
+    with pytest.raises(ValueError, match="offsets must be finite numbers, got nan"):
+        reproduce(offsets=(0.1, float("nan")))
+    with pytest.raises(ValueError, match="offsets must be finite numbers, got inf"):
+        reproduce(offsets=(float("inf"),))
+    with pytest.raises(ValueError, match=r"offset e = 30 puts the filters' initial speed"):
+        reproduce(offsets=(0.5, 30.0))

@@ -70,14 +70,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {info.rows} rows x {len(info.columns)} columns to {out} "
           f"({info.rows / wall:.0f} rows/s)")  # fmt: skip
     if args.plot:
-        import matplotlib.pyplot as plt
-
+        from ..plots import save_figures
         from ..plots.logs import plot_estimate
 
         png = os.path.splitext(out)[0] + ".png"
         fig = plot_estimate(info.columns, info.kept, title=f"{kind} estimates, {args.log}")
-        fig.savefig(png, dpi=100)
-        plt.close(fig)
+        save_figures({os.path.basename(png): fig}, os.path.dirname(os.path.abspath(png)), dpi=100)
         print(f"wrote {png}")
     if info.diverged_row is not None:
         print(f"vke estimate: warning: the filter diverged at data row {info.diverged_row} "

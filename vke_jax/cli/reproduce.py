@@ -7,7 +7,7 @@ import time
 from .._constants import WINDOW
 from ..estimators import estimator_names, get_estimator, get_estimators
 from ..filters.continuous import FORMS, ContinuousOptions
-from ..io import ensure_writable_dir, load_filter_params, write_json
+from ..io import atomic_open, ensure_writable_dir, load_filter_params, write_json
 from ..plots import save_figures
 from ..plots.reproduction import reproduction_figures
 from ..workflows.report import summary_dict, summary_markdown
@@ -97,12 +97,16 @@ def run(args: argparse.Namespace) -> int:
                            solver=solver)  # fmt: skip
     for line in (f for row in summary.get("step_statistics", ()) for f in row["failures"]):
         say(f"solve failed: {line}")
-    write_json(os.path.join(out, "summary.json"), summary)
+    figures = {}
     if not args.no_figures:
         say("drawing figures")
-        save_figures(reproduction_figures(rep), out)
+        figures = reproduction_figures(rep)
+    # Everything is computed before the first file is written, and summary.json (what
+    # scripts read) comes last: a failure leaves no summary.json without its summary.md.
+    save_figures(figures, out)
     markdown = summary_markdown(summary, estimators, time.perf_counter() - start)
-    with open(os.path.join(out, "summary.md"), "w") as handle:
+    with atomic_open(os.path.join(out, "summary.md")) as handle:
         handle.write(markdown)
+    write_json(os.path.join(out, "summary.json"), summary)
     say(f"wrote {out}/summary.json, {out}/summary.md" + ("" if args.no_figures else " and figures"))
     return 0

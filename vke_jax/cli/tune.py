@@ -8,6 +8,7 @@ import numpy as np
 from .._constants import ESTIMATE_NAMES
 from ..estimators import estimator_names, get_estimator
 from ..io import ensure_writable_dir, save_filter_params, write_json
+from ..plots import save_figures
 from ..plots.tuning import plot_history
 from ..workflows.tuning import INIT_KEYS, TUNE_TARGETS, run_tuning
 
@@ -151,11 +152,11 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress, log=print,
     )  # fmt: skip
     result, report = outcome.result, outcome.report
+    # The figure first: a failure drawing it then leaves no params.json without it.
+    figure = plot_history(result.history, outcome.trainables)
     save_filter_params(os.path.join(out, "params.json"), outcome.estimator, result.params)
     write_json(os.path.join(out, "report.json"), report)
-    plot_history(result.history, outcome.trainables).savefig(
-        os.path.join(out, "tuning.png"), dpi=100
-    )
+    save_figures({"tuning.png": figure}, out, dpi=100)
     print(f"{result.message}; held-out loss {report['test']['before']:.4g} -> "
           f"{report['test']['after']:.4g}; wrote {out}/params.json, report.json, "
           "tuning.png")  # fmt: skip

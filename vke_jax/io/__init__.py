@@ -4,11 +4,12 @@ Nothing in the core (vehicle, filters, estimators, evaluation, workflows' comput
 imports this package; the CLI and the workflows' file-level entry points do.
 """
 
-from .files import ensure_writable_dir, ensure_writable_file
+from .files import atomic_open, ensure_writable_dir, ensure_writable_file
 from .params import load_filter_params, save_filter_params
 from .tables import format_cell, write_csv, write_json, write_rows
 
 __all__ = [
+    "atomic_open",
     "ensure_writable_dir",
     "ensure_writable_file",
     "format_cell",

@@ -1,6 +1,10 @@
-"""Output paths: directories and files checked writable before any work starts."""
+"""Output paths: directories and files checked writable before any work starts, and files
+written atomically (a failure or Ctrl-C mid-write leaves the old file, or none, never half
+of a new one)."""
 
+import contextlib
 import os
+import tempfile
 
 
 def ensure_writable_dir(path: str) -> str:
@@ -23,3 +27,46 @@ def ensure_writable_file(path: str) -> str:
     parent = os.path.dirname(os.path.abspath(path))
     ensure_writable_dir(parent)
     return path
+
+
+def _file_mode(path: str) -> int:
+    """The permission bits `path` has, or that a new file gets under the process's umask."""
+    try:
+        return os.stat(path).st_mode & 0o777
+    except FileNotFoundError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
+@contextlib.contextmanager
+def atomic_open(path: str, mode: str = "w", **kwargs):
+    """Open a temporary file next to `path` for writing; on success it replaces `path`.
+
+    If the block raises (or is interrupted), the temporary file is removed and `path` is
+    left as it was: a reader never sees a truncated, valid-looking file.
+
+    Args:
+        path: the file to write. mode: "w" or "wb". **kwargs: passed to `open` (e.g.
+            `newline=""` for CSV).
+
+    Example:
+        >>> import os, tempfile
+        >>> path = os.path.join(tempfile.mkdtemp(), "out.txt")
+        >>> with atomic_open(path) as handle:
+        ...     _ = handle.write("done")
+        >>> open(path).read()
+        'done'
+    """
+    directory = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, mode, **kwargs) as handle:
+            yield handle
+        # mkstemp makes the file private (0600): give it the mode a plain open would.
+        os.chmod(tmp, _file_mode(path))
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise

@@ -1,6 +1,7 @@
 """runs.csv of a Monte-Carlo batch: one row per run and estimator."""
 
 from .._constants import ESTIMATE_NAMES
+from .files import atomic_open
 from .tables import format_cell, write_rows
 
 RUNS_COLUMNS = ("run", "e", "seed", "vx0", "estimator", *[f"rmse_{q}" for q in ESTIMATE_NAMES],
@@ -27,5 +28,5 @@ def write_runs_csv(path: str, result) -> None:
 
     rows = [row(i, name, result.per_run[name]) for name in result.names
             for i in range(result.runs)]  # fmt: skip
-    with open(path, "w", newline="") as handle:
+    with atomic_open(path, newline="") as handle:
         write_rows(handle, [RUNS_COLUMNS, *rows])

@@ -7,6 +7,8 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
+from .files import atomic_open
+
 
 def format_cell(value: float) -> str:
     """A float as a CSV cell: `repr` (round-trips float64), the empty string for NaN/inf."""
@@ -27,7 +29,7 @@ def write_csv(path: str, columns: Sequence[str], data: np.ndarray) -> None:
     data = np.asarray(data, dtype=float)
     if data.ndim != 2 or data.shape[1] != len(columns):
         raise ValueError(f"data has shape {data.shape}, expected (rows, {len(columns)}).")
-    with open(path, "w", newline="") as handle:
+    with atomic_open(path, newline="") as handle:
         csv.writer(handle).writerow(columns)
         writer = csv.writer(handle)
         writer.writerows([format_cell(v) for v in row] for row in data)
@@ -48,6 +50,6 @@ def _jsonable(value):
 
 def write_json(path: str, obj) -> None:
     """Write `obj` as indented JSON; arrays become lists, non-finite floats become null."""
-    with open(path, "w") as handle:
+    with atomic_open(path) as handle:
         json.dump(_jsonable(obj), handle, indent=2)
         handle.write("\n")

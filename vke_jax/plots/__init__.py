@@ -11,9 +11,11 @@ from collections.abc import Mapping
 import matplotlib.pyplot as plt
 from matplotlib.figure import Figure
 
+from ..io.files import atomic_open
+
 
 def save_figures(figures: Mapping[str, Figure], out_dir: str, *, dpi: int = 110) -> list[str]:
-    """Write each figure as `out_dir/<name>` (PNG) and close it; returns the paths.
+    """Write each figure as `out_dir/<name>` (PNG, atomically) and close it; returns the paths.
 
     Args:
         figures: {file name: Figure}. out_dir: an existing directory. dpi: resolution.
@@ -21,7 +23,8 @@ def save_figures(figures: Mapping[str, Figure], out_dir: str, *, dpi: int = 110)
     paths = []
     for name, fig in figures.items():
         path = os.path.join(out_dir, name)
-        fig.savefig(path, dpi=dpi)
+        with atomic_open(path, "wb") as handle:  # no half-written PNG on a failure
+            fig.savefig(handle, format="png", dpi=dpi)
         plt.close(fig)
         paths.append(path)
     return paths

@@ -48,6 +48,7 @@ from .._checks import check_covariance, check_increasing
 from .._constants import ESTIMATE_NAMES
 from ..estimators import AbstractEstimator, FilterEstimator, estimator_names, get_estimator
 from ..filters.ekf import FilterOptions, init_state, model_bounds, run_steps
+from ..io.files import atomic_open
 from ..io.logs import as_columns, csv_blocks
 from ..io.tables import write_rows
 from ..vehicle.params import VehicleParams
@@ -463,7 +464,8 @@ def estimate_csv(
     runner = _Runner(est, x0, P0, min(chunk_size, rows))
     columns = output_columns(est)
     kept = []
-    with open(out, "w", newline="") as handle:
+    # Atomic: a failure mid-log leaves no truncated CSV (nor overwrites a good one).
+    with atomic_open(out, newline="") as handle:
         write_rows(handle, [columns])
         for block in csv_blocks(path, needed, chunk_size):
             start_row = runner.rows

@@ -24,12 +24,13 @@ from ..evaluation.metrics import rmse, stats_over_runs, window_mask
 from ..filters.continuous import ContinuousOptions, ContinuousStats, solve_failures, summarize_stats
 from ..vehicle.maneuvers import ThesisManeuver
 from ..vehicle.params import BurckhardtParams, VehicleParams
-from ..vehicle.plant import Trajectory, simulate
+from ..vehicle.plant import MIN_SPEED, Trajectory, simulate
 from ..vehicle.sensors import sample_sensors
 
 # The estimators of the thesis' comparison, in the order of its tables (registry names).
 THESIS_ESTIMATORS = ("kinematic", "ls", "nd", "nd_thesis")
 THESIS_OFFSETS = (0.1, 0.3, 0.5, 1.0)
+THESIS_VX0 = 25.0  # the manoeuvre's initial speed [m/s] (eq (36); `simulate`'s default start)
 MODES = ("continuous-discrete", "continuous")
 # The thesis' Table 3 (ode45 at RelTol = AbsTol = 8e-4): smallest and mean step [s] of its
 # two filters; an estimator's `thesis_filter` says which one it is a version of.
@@ -165,6 +166,7 @@ def reproduce(
         raise ValueError(f"seeds must be >= 1, got {seeds}.")
     if len(offsets) == 0:
         raise ValueError("offsets must not be empty.")
+    check_offsets(offsets)
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}.")
     if mode == "continuous":
@@ -183,6 +185,22 @@ def reproduce(
     out = jax.block_until_ready(_program(traj, e, keys, estimators, continuous))
     return Reproduction(traj=traj, offsets=e, seeds=jnp.arange(seeds), estimators=estimators,
                         runs=out, mode=mode)  # fmt: skip
+
+
+def check_offsets(offsets: Sequence[float], vx0: float = THESIS_VX0) -> None:
+    """Raise ValueError unless every offset e is finite and leaves the filters' initial speed
+    vx0 - e above `MIN_SPEED` (the thesis manoeuvre starts at vx0 = 25 m/s)."""
+    e = np.asarray(offsets, float)
+    bad = ~np.isfinite(e)
+    if bad.any():
+        raise ValueError(f"offsets must be finite numbers, got {float(e[bad][0])!r}.")
+    low = vx0 - e <= MIN_SPEED
+    if low.any():
+        raise ValueError(
+            f"offset e = {e[low][0]:g} puts the filters' initial speed vx0 - e = "
+            f"{vx0 - e[low][0]:g} m/s at or below MIN_SPEED = {MIN_SPEED} m/s; use offsets "
+            f"e < {vx0 - MIN_SPEED:g}."
+        )
 
 
 def summarize(rep: Reproduction, window: tuple[float, float] = WINDOW) -> list[dict]:
