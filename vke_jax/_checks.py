@@ -83,6 +83,16 @@ def as_covariance(
     return R
 
 
+def as_noise_density(
+    Q: Float[ArrayLike, "..."] | float | list | tuple, dim: int, name: str = "Q"
+) -> Float[Array, "n n"]:
+    """A process-noise density from a scalar (times I(dim)), a (dim,) diagonal or a
+    (dim, dim) matrix, checked positive semidefinite when its values are concrete (a scalar
+    is taken as given)."""
+    Q = jnp.asarray(Q, float)
+    return Q * jnp.eye(dim) if Q.ndim == 0 else as_covariance(Q, dim, name, definite=False)
+
+
 def check_increasing(
     name: str,
     t,

@@ -164,9 +164,10 @@ class AbstractEstimator(eqx.Module):
         """
 
     @abc.abstractmethod
-    def offset_prior(self, e: ScalarLike, traj: Trajectory):
+    def offset_prior(self, e: ScalarLike, traj: Trajectory, *, continuous: bool = False):
         """The thesis prior (x0, P0) with initial offset e [m/s, m/s, rad/s] on a simulated
-        record (its true initial state gives the speed); (None, None) without a model."""
+        record (its true initial state gives the speed), for the continuous-time form when
+        `continuous`; (None, None) without a model."""
 
     @abc.abstractmethod
     def log_prior(self, first_row: Mapping[str, float], **start):
@@ -193,7 +194,7 @@ class AbstractEstimator(eqx.Module):
             e: initial offset [m/s, m/s, rad/s] of vx, vy, r.
             continuous: run the continuous-time (Kalman-Bucy) form with these settings.
         """
-        x0, P0 = self.offset_prior(e, traj)
+        x0, P0 = self.offset_prior(e, traj, continuous=continuous is not None)
         return self.run(traj.ts, record_signals(traj, z), x0, P0, continuous=continuous)
 
     def replace(self, **changes) -> "AbstractEstimator":
@@ -320,10 +321,6 @@ class FilterEstimator(AbstractEstimator):
         big = jnp.asarray(self.P0, float)
         sus = big if sus is None else jnp.asarray(sus, float)
         return x0, jnp.diag(jnp.stack([sus if n in SUSPENSION_STATES else big for n in names]))
-
-    def run_record(self, traj, z, e, *, continuous=None):
-        x0, P0 = self.offset_prior(e, traj, continuous=continuous is not None)
-        return self.run(traj.ts, record_signals(traj, z), x0, P0, continuous=continuous)
 
     def log_prior(
         self,

@@ -50,7 +50,7 @@ class KinematicEstimator(AbstractEstimator):
         return EstimatorRun(estimate, jnp.full_like(estimate, jnp.nan), jnp.array(False), nan,
                             nan, None)  # fmt: skip
 
-    def offset_prior(self, e, traj):
+    def offset_prior(self, e, traj, *, continuous=False):
         return None, None
 
     def log_prior(self, first_row, **start):

@@ -11,10 +11,9 @@ import dataclasses
 import json
 
 import equinox as eqx
-import jax.numpy as jnp
 import numpy as np
 
-from .._checks import as_covariance
+from .._checks import as_covariance, as_noise_density
 from ..estimators import AbstractEstimator, estimator_names, get_estimator
 from .tables import write_json
 
@@ -75,8 +74,7 @@ def _read(path: str) -> dict:
 def _with_numbers(model, data: dict):
     """The registered `model` with the file's leaves (checked) in place of its own."""
     n, m = model.Q.shape[0], model.R.shape[0]
-    Q = jnp.asarray(data["Q"], float)
-    Q = Q * jnp.eye(n) if Q.ndim == 0 else as_covariance(Q, n, "Q", definite=False)
+    Q = as_noise_density(data["Q"], n)
     # JSON gives nested lists; the checks take arrays.
     R = as_covariance(np.asarray(data["R"], float), m, "R")
     model = eqx.tree_at(lambda mo: (mo.Q, mo.R), model, (Q, R))

@@ -169,34 +169,33 @@ class _Validator:
 
     def _units(self, cols, start):
         hint = " (pass check_units=False / --no-unit-check if the values are right)"
-        if "delta" in cols:
-            delta = cols["delta"]
-            big = np.flatnonzero(np.abs(delta) > MAX_DELTA)
-            if big.size:
-                raise ValueError(
-                    f"{self.where(start + big[0])}: delta = {float(delta[big[0]])!r} is beyond "
-                    f"+-{MAX_DELTA} rad at the road wheel; it looks like degrees (multiply by "
-                    f"pi/180) or a steering-wheel angle (divide by the steering ratio){hint}."
-                )
+
+        def first_beyond(values, limit):
+            big = np.flatnonzero(np.abs(values) > limit)
+            return None if big.size == 0 else int(big[0])
+
+        i = first_beyond(cols["delta"], MAX_DELTA) if "delta" in cols else None
+        if i is not None:
+            raise ValueError(
+                f"{self.where(start + i)}: delta = {float(cols['delta'][i])!r} is beyond "
+                f"+-{MAX_DELTA} rad at the road wheel; it looks like degrees (multiply by "
+                f"pi/180) or a steering-wheel angle (divide by the steering ratio){hint}."
+            )
         for c in ("omega_f", "omega_r"):
-            if c not in cols:
-                continue
-            w = cols[c]
-            big = np.flatnonzero(np.abs(w) * self.Rw > MAX_WHEEL_SPEED)
-            if big.size:
+            i = first_beyond(cols[c] * self.Rw, MAX_WHEEL_SPEED) if c in cols else None
+            if i is not None:
+                w = float(cols[c][i])
                 raise ValueError(
-                    f"{self.where(start + big[0])}: {c} = {float(w[big[0]])!r} rad/s means a wheel "
-                    f"surface speed of {abs(w[big[0]]) * self.Rw:.0f} m/s (Rw = {self.Rw} m); "
-                    "it looks like rpm (multiply by 2 pi/60 = 0.10472){hint}."
+                    f"{self.where(start + i)}: {c} = {w!r} rad/s means a wheel surface speed "
+                    f"of {abs(w) * self.Rw:.0f} m/s (Rw = {self.Rw} m); it looks like rpm "
+                    f"(multiply by 2 pi/60 = 0.10472){hint}."
                 )
-        if "r" in cols:
-            r = cols["r"]
-            big = np.flatnonzero(np.abs(r) > MAX_YAW_RATE)
-            if big.size:
-                raise ValueError(
-                    f"{self.where(start + big[0])}: yaw rate r = {float(r[big[0]])!r} is beyond "
-                    f"+-{MAX_YAW_RATE} rad/s; it looks like deg/s (multiply by pi/180){hint}."
-                )
+        i = first_beyond(cols["r"], MAX_YAW_RATE) if "r" in cols else None
+        if i is not None:
+            raise ValueError(
+                f"{self.where(start + i)}: yaw rate r = {float(cols['r'][i])!r} is beyond "
+                f"+-{MAX_YAW_RATE} rad/s; it looks like deg/s (multiply by pi/180){hint}."
+            )
 
 
 def _too_few(rows: int, source: str) -> None:

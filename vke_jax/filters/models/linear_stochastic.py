@@ -15,7 +15,7 @@ setting, reproduced honestly; `vke tune` fixes it by gradient.
 
 import jax.numpy as jnp
 
-from ..._checks import as_covariance
+from ..._checks import as_covariance, as_noise_density
 from ..._types import Array, Float, ScalarLike
 from ...vehicle.body import planar_accelerations, wheel_accelerations
 from ...vehicle.params import DEFAULT_R0, VehicleParams
@@ -52,8 +52,7 @@ class LinearStochasticModel(AbstractDesignModel):
 
     def __init__(self, vehicle: VehicleParams | None = None, Q=THESIS_Q0, R=DEFAULT_R0):
         self.vehicle = VehicleParams() if vehicle is None else vehicle
-        Q = jnp.asarray(Q, float)
-        self.Q = Q * jnp.eye(17) if Q.ndim == 0 else as_covariance(Q, 17, "Q", definite=False)
+        self.Q = as_noise_density(Q, 17)
         self.R = as_covariance(R, 5, "R")
 
     @classmethod

@@ -17,7 +17,7 @@ import abc
 import jax.numpy as jnp
 import numpy as np
 
-from ..._checks import as_covariance
+from ..._checks import as_covariance, as_noise_density
 from ..._types import Array, Float, ScalarLike
 from ...vehicle.body import (
     heave_pitch_accelerations,
@@ -82,8 +82,7 @@ class AbstractNDModel(AbstractDesignModel):
         n = len(self.state_names)
         self.vehicle = VehicleParams() if vehicle is None else vehicle
         self.tire = BurckhardtParams() if tire is None else tire
-        Q = jnp.asarray(Q, float)
-        Q = Q * jnp.eye(n) if Q.ndim == 0 else as_covariance(Q, n, "Q", definite=False)
+        Q = as_noise_density(Q, n)
         if q_lambda is not None:
             Q = Q.at[n - 1, n - 1].set(q_lambda)
         self.Q = as_covariance(Q, n, "Q", definite=False)
