@@ -155,9 +155,9 @@ def test_default_nd_starts_from_the_thesis_prior():
 
 
 def test_offsets_are_checked_before_any_work():
-    with pytest.raises(ValueError, match="offsets must be finite numbers, got nan"):
+    with pytest.raises(ValueError, match="offsets contain NaN or inf"):
         reproduce(offsets=(0.1, float("nan")))
-    with pytest.raises(ValueError, match="offsets must be finite numbers, got inf"):
+    with pytest.raises(ValueError, match="offsets contain NaN or inf"):
         reproduce(offsets=(float("inf"),))
-    with pytest.raises(ValueError, match=r"offset e = 30 puts the filters' initial speed"):
+    with pytest.raises(ValueError, match=r"offset e = 30 in run 1 puts the filters' initial"):
         reproduce(offsets=(0.5, 30.0))

@@ -24,8 +24,9 @@ from ..evaluation.metrics import rmse, stats_over_runs, window_mask
 from ..filters.continuous import ContinuousOptions, ContinuousStats, solve_failures, summarize_stats
 from ..vehicle.maneuvers import ThesisManeuver
 from ..vehicle.params import BurckhardtParams, VehicleParams
-from ..vehicle.plant import MIN_SPEED, Trajectory, simulate
+from ..vehicle.plant import Trajectory, simulate
 from ..vehicle.sensors import sample_sensors
+from .montecarlo.batch import check_offsets_seeds, check_speeds
 
 # The estimators of the thesis' comparison, in the order of its tables (registry names).
 THESIS_ESTIMATORS = ("kinematic", "ls", "nd", "nd_thesis")
@@ -166,7 +167,8 @@ def reproduce(
         raise ValueError(f"seeds must be >= 1, got {seeds}.")
     if len(offsets) == 0:
         raise ValueError("offsets must not be empty.")
-    check_offsets(offsets)
+    e, _ = check_offsets_seeds(offsets, None)  # finite
+    check_speeds(np.full(e.shape, THESIS_VX0), e, estimators)
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}.")
     if mode == "continuous":
@@ -185,22 +187,6 @@ def reproduce(
     out = jax.block_until_ready(_program(traj, e, keys, estimators, continuous))
     return Reproduction(traj=traj, offsets=e, seeds=jnp.arange(seeds), estimators=estimators,
                         runs=out, mode=mode)  # fmt: skip
-
-
-def check_offsets(offsets: Sequence[float], vx0: float = THESIS_VX0) -> None:
-    """Raise ValueError unless every offset e is finite and leaves the filters' initial speed
-    vx0 - e above `MIN_SPEED` (the thesis manoeuvre starts at vx0 = 25 m/s)."""
-    e = np.asarray(offsets, float)
-    bad = ~np.isfinite(e)
-    if bad.any():
-        raise ValueError(f"offsets must be finite numbers, got {float(e[bad][0])!r}.")
-    low = vx0 - e <= MIN_SPEED
-    if low.any():
-        raise ValueError(
-            f"offset e = {e[low][0]:g} puts the filters' initial speed vx0 - e = "
-            f"{vx0 - e[low][0]:g} m/s at or below MIN_SPEED = {MIN_SPEED} m/s; use offsets "
-            f"e < {vx0 - MIN_SPEED:g}."
-        )
 
 
 def summarize(rep: Reproduction, window: tuple[float, float] = WINDOW) -> list[dict]:

@@ -7,7 +7,6 @@ anything is compiled.
 """
 
 import dataclasses
-from collections.abc import Sequence
 from typing import NamedTuple
 
 import equinox as eqx
@@ -17,7 +16,7 @@ import numpy as np
 from ..._checks import as_covariance
 from ..._constants import ESTIMATE_NAMES
 from ..._types import RealLike
-from ...estimators import AbstractEstimator, estimator_names, get_estimators
+from ...estimators import AbstractEstimator
 from ...vehicle.maneuvers import AbstractManeuver, ThesisManeuver
 from ...vehicle.params import BurckhardtParams, VehicleParams
 from ...vehicle.plant import MIN_SPEED, sample_times
@@ -72,21 +71,6 @@ class Batch(NamedTuple):
     def runs(self) -> int:
         """The number of runs B."""
         return int(self.e.shape[0])
-
-
-def check_estimators(estimators: Sequence) -> tuple[AbstractEstimator, ...]:
-    """The estimator objects of registry names or estimators (checked: known, no repeat).
-
-    Raises:
-        ValueError: an unknown name, an empty sequence or a repeated estimator.
-    """
-    if isinstance(estimators, str | AbstractEstimator):
-        estimators = (estimators,)
-    known = estimator_names()
-    unknown = [n for n in estimators if isinstance(n, str) and n not in known]
-    if unknown:
-        raise ValueError(f"unknown estimator(s) {unknown}; choose from {list(known)}.")
-    return get_estimators(tuple(estimators))
 
 
 def check_offsets_seeds(offsets, seeds) -> tuple[np.ndarray, np.ndarray]:
@@ -209,11 +193,13 @@ def describe_batch(
     else:
         plant = {"vehicle": _as_float_tree(vehicle), "tire": _as_float_tree(tire),
                  "maneuver": _as_float_tree(maneuver), "vx0": np.asarray(v0[0])}  # fmt: skip
-    _check_speeds(v0, e, estimators)
+    check_speeds(v0, e, estimators)
     return Batch(e=e, seed=seed, vx0=np.asarray(v0, float), per_run_sim=per_run_sim, plant=plant)
 
 
-def _check_speeds(v0: np.ndarray, e: np.ndarray, estimators) -> None:
+def check_speeds(v0: np.ndarray, e: np.ndarray, estimators) -> None:
+    """Raise ValueError unless every run starts above `MIN_SPEED` (vx0 (B,) [m/s]) and, for
+    estimators with a design model, so does the filters' prior speed vx0 - e (e (B,))."""
     if np.any(v0 <= MIN_SPEED):
         j = int(np.argmax(v0 <= MIN_SPEED))
         raise ValueError(

@@ -11,7 +11,7 @@ from jax.sharding import PartitionSpec as P
 
 from ..._constants import WINDOW
 from ..._types import ArrayLike, PRNGKeyArray, RealLike
-from ...estimators import AbstractEstimator
+from ...estimators import AbstractEstimator, get_estimators
 from ...vehicle.maneuvers import AbstractManeuver
 from ...vehicle.params import DEFAULT_R0, BurckhardtParams, VehicleParams
 from ...vehicle.plant import sample_times
@@ -87,7 +87,7 @@ def monte_carlo(
             initial speed at or below `MIN_SPEED`, more devices than exist, bad chunk size.
     """
     wall_start = time.perf_counter()
-    ests = _batch.check_estimators(estimators)
+    ests = get_estimators(estimators)
     e, seed = _batch.check_offsets_seeds(offsets, seeds)
     devs = _batch.resolve_devices(devices)
     chunk = _batch.chunk_length(chunk_size, e.shape[0], len(devs))
