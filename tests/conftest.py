@@ -5,9 +5,14 @@ Strict promotion (`jax_numpy_dtype_promotion="strict"`) makes any implicit mixin
 dtype-explicit. vke_jax passes under it; Python scalars stay weakly typed and are allowed.
 """
 
+import os
+
 import jax
 import pytest
 
+# The CLI turns the persistent compilation cache on by default; tests that call `main` in
+# this process must not fill the user's ~/.cache (tests of the cache clear this themselves).
+os.environ.setdefault("VKE_JAX_NO_CACHE", "1")
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 

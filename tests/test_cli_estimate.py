@@ -8,7 +8,7 @@ import pytest
 
 from vke_jax import BurckhardtParams, ThesisManeuver, VehicleParams, sample_sensors, simulate
 from vke_jax.cli import main
-from vke_jax.estimators import DEFAULT_ND_OPTIONS, default_nd_model, get_estimator
+from vke_jax.estimators import get_estimator
 from vke_jax.filters.ekf import run_filter
 from vke_jax.filters.models.linear_stochastic import LinearStochasticModel
 from vke_jax.io import save_filter_params, write_csv
@@ -69,19 +69,20 @@ def test_round_trip_matches_the_in_memory_filter(log, nd_cli):
     delta = cols["delta"].copy()
     for i in HELD_DELTA_ROWS:  # the documented zero-order hold of a missing input
         delta[i] = delta[i - 1]
-    model = default_nd_model()
+    est = get_estimator("nd")
     first = {"omega_f": cols["omega_f"][0], "omega_r": cols["omega_r"][0], "r": cols["r"][0]}
-    x0, P0 = get_estimator("nd").replace(model=model).log_prior(first)
-    u = np.column_stack([delta, cols["omega_f"], cols["omega_r"]])
-    z = np.column_stack([cols["r"], cols["ax"], cols["ay"]])
-    ref = run_filter(model, x0, P0, cols["t"], u, z, options=DEFAULT_ND_OPTIONS)
+    x0, P0 = est.log_prior(first)
+    us, zs = est.select_signals({**cols, "delta": delta})
+    ref = run_filter(est.model, x0, P0, cols["t"], us, zs, options=est.options)
     data = nd_cli["data"]
     assert data.shape[0] == cols["t"].shape[0] > 2000
     np.testing.assert_array_equal(data[:, 0], cols["t"])
     y, s = np.asarray(ref.outputs), np.asarray(ref.outputs_std)
     expected = np.column_stack([y[:, :7], s[:, :7], y[:, 7:], s[:, 7:]])
     # The CLI ran in three chunks carrying (x, P); the reference in one run.
-    np.testing.assert_allclose(data[:, 1:], expected, rtol=1e-10, atol=1e-10)
+    columns = output_columns("nd")
+    np.testing.assert_allclose(data[:, 1 : columns.index("fit_ok")], expected, rtol=1e-10,
+                               atol=1e-10)  # fmt: skip
 
 
 def test_round_trip_is_close_to_the_truth(log, nd_cli):
@@ -115,7 +116,10 @@ def test_ls_and_kinematic(log, tmp_path):
     assert main(["estimate", "--log", log["path"], "--filter", "ls", "--out", out]) == 0
     header, data = _read(out)
     assert header == list(output_columns("ls"))
-    assert np.all(np.isfinite(data))
+    # vx, vy are unobservable in the LS model: their std is empty (NaN), not the prior's.
+    unobservable = [header.index(c) for c in ("vx_std", "vy_std")]
+    assert np.isnan(data[:, unobservable]).all()
+    assert np.all(np.isfinite(np.delete(data, unobservable, axis=1)))
     out = str(tmp_path / "kin.csv")
     assert main(["estimate", "--log", log["path"], "--filter", "kinematic", "--out", out]) == 0
     header, data = _read(out)

@@ -9,6 +9,7 @@ import os
 import pytest
 
 from vke_jax.cli import main
+from vke_jax.estimators import get_estimator
 
 ARGS = ["reproduce", "--seeds", "2", "--offsets", "0.1,1"]
 ESTIMATORS = ("kinematic", "ls", "nd", "nd_thesis")
@@ -25,7 +26,22 @@ def no_figures(tmp_path_factory):
 def test_summary_json_contract(no_figures):
     with open(no_figures / "summary.json") as handle:
         summary = json.load(handle)
-    assert set(summary) == {"mode", "window", "rate_hz", "seeds", "results", "results_full"}
+    assert set(summary) == {"mode", "window", "rate_hz", "seeds", "results", "results_full",
+                            "consistency"}  # fmt: skip
+    rows = summary["consistency"]
+    assert [(r["estimator"], r["e"]) for r in rows] == [
+        (name, e) for name in ESTIMATORS for e in (0.1, 1.0)
+    ]
+    for row in rows:
+        est = get_estimator(row["estimator"])
+        expected = set()  # the kinematic estimator: no covariance, no std
+        if est.model is not None:  # NaN std (unobservable) is absent
+            lam = {"lam"} if est.has_lambda else set()
+            expected = (set(est.reported) - set(est.unobservable)) | lam
+        if row["diverged"] < row["runs"]:
+            assert set(row["quantities"]) == expected, row
+        for stats in row["quantities"].values():
+            assert set(stats) == {"cover3", "msz"} and 0 <= stats["cover3"] <= 1
     assert summary["mode"] == "continuous-discrete"
     assert summary["window"] == [0.5, 3.0]
     assert summary["rate_hz"] == 1000.0 and summary["seeds"] == 2

@@ -44,7 +44,7 @@ def record():
 
 def test_registry_names_and_errors(registered):
     names = vk.estimator_names()
-    assert names[:5] == ("kinematic", "ls", "nd", "nd_thesis", "nd_static")
+    assert names[:6] == ("kinematic", "ls", "nd", "nd_thesis", "nd_inputs", "nd_static")
     assert "nd_slow_lambda" in names
     assert vk.get_estimator("nd_slow_lambda") is SLOW_LAMBDA
     assert vk.get_estimator(SLOW_LAMBDA) is SLOW_LAMBDA
@@ -62,14 +62,17 @@ def test_what_an_estimator_knows():
     assert ls.signal_names == ("delta", "Tb", "r", "omega_f", "omega_r", "ax", "ay")
     assert kin.signal_names == ("delta", "omega_f", "omega_r", "r") and kin.model is None
     assert ls.nees_states == (0, 1, 2, 3, 4, 5, 8, 11, 14) and ls.nis_dof == 5
-    assert nd.nees_states == tuple(range(8)) and nd.nis_dof == 3 and nd.has_lambda
+    assert nd.nees_states == tuple(range(10)) and nd.nis_dof == 5 and nd.has_lambda
+    inputs = vk.get_estimator("nd_inputs")
+    assert inputs.signal_names == nd.signal_names and inputs.nis_dof == 3
+    assert inputs.nees_states == tuple(range(8))
     assert kin.reported == ("vx", "vy") and not ls.has_lambda
     assert vk.get_estimator("nd_static").nees_states == (0, 1, 2, 3)
 
 
 def test_the_thesis_priors_by_state_name(record):
     traj, _ = record
-    nd, ls = vk.get_estimator("nd"), vk.get_estimator("ls")
+    nd, ls = vk.get_estimator("nd_inputs"), vk.get_estimator("ls")
     for est, reference in ((nd, vk.nd_initial_state(0.3, vx0=traj.states[0, 0])),
                            (ls, vk.ls_initial_state(0.3, vx0=traj.states[0, 0],
                                                     omega_f0=traj.states[0, 3],
@@ -85,7 +88,7 @@ def test_user_estimator_in_monte_carlo(registered):
     summary = result.summary()
     assert list(summary) == ["nd", "nd_slow_lambda"]
     mine = summary["nd_slow_lambda"]
-    assert mine["diverged"] == 0 and mine["nees_dof"] == 8 and mine["nis_dof"] == 3
+    assert mine["diverged"] == 0 and mine["nees_dof"] == 10 and mine["nis_dof"] == 5
     assert all(np.isfinite(v) for v in mine["rmse_mean"].values())
     assert mine["rmse_mean"] != summary["nd"]["rmse_mean"]  # another filter, other numbers
 

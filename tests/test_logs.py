@@ -193,7 +193,9 @@ def test_divergence_is_nan_from_the_first_diverged_row_across_chunks(tmp_path):
     cols["ay"][30:] = 1e4
     ref = estimate(cols)
     assert ref.diverged_row == 30
-    assert np.isnan(ref.table[30:, 1:]).all() and np.isfinite(ref.table[:30]).all()
+    assert np.isnan(ref.table[30:, 1:-1]).all() and np.isfinite(ref.table[:30]).all()
+    assert (ref.column("fit_ok")[30:] == 0).all()  # diverged rows do not fit
+    assert ref.diverged_time == cols["t"][30] and "after a step of dt" in ref.diverged_reason
     np.testing.assert_array_equal(ref.table[:, 0], cols["t"])
     path = _write(tmp_path / "log.csv", cols)
     out = tmp_path / "out.csv"
@@ -202,14 +204,14 @@ def test_divergence_is_nan_from_the_first_diverged_row_across_chunks(tmp_path):
     np.testing.assert_array_equal(info.kept, ref.table)
     lines = out.read_text().splitlines()
     assert lines[0].split(",") == list(output_columns("nd"))
-    assert lines[31].split(",")[1:] == [""] * 16 and "" not in lines[30].split(",")
+    assert lines[31].split(",")[1:] == [""] * 16 + ["0.0"] and "" not in lines[30].split(",")
 
 
 def test_columns_and_initial_state():
     assert required_columns("nd") == ("t", "delta", "omega_f", "omega_r", "r", "ax", "ay")
     assert required_columns("ls")[-1] == "ay" and "Tb" in required_columns("ls")
     assert output_columns("nd")[-2:] == ("lam", "lam_std")
-    assert len(output_columns("ls")) == 15
+    assert len(output_columns("ls")) == 16 and output_columns("ls")[-1] == "fit_ok"
     nd = eqx.tree_at(lambda e: e.model.vehicle.Rw, get_estimator("nd"), 0.3)
     x0, P0 = nd.log_prior({"omega_f": 70.0, "omega_r": 80.0, "r": 0.1})
     np.testing.assert_allclose(x0, [22.5, 0, 0.1, 0, 0, 0, 0, 1.0])

@@ -277,7 +277,7 @@ def test_figures_are_returned(base):
     from vke_jax.plots.montecarlo import montecarlo_figures
 
     figures = montecarlo_figures(base)
-    assert list(figures) == ["envelopes.png", "consistency.png", "rmse_hist.png"]
+    assert list(figures) == ["envelopes.png", "consistency.png", "rmse_hist.png", "coverage.png"]
     assert all(isinstance(f, Figure) for f in figures.values())
     for fig in figures.values():
         plt.close(fig)
@@ -322,10 +322,12 @@ def test_cli_writes_metrics(base, tmp_path, capsys):
     for k in ("rmse_mean", "rmse_p95", "diverged", "anees", "anis", "nees_bounds"):
         assert k in nd, k
     assert set(nd["rmse_mean"]) >= {"vx", "vy", "r"} and len(nd["nees_bounds"]) == 2
+    assert set(nd["consistency"]) >= {"vx", "vy", "r", "lam"}
+    assert all(set(v) == {"cover3", "msz"} for v in nd["consistency"].values())
     lines = (out / "runs.csv").read_text().splitlines()
     assert lines[0].startswith("run,e,seed,") and lines[0].endswith(",diverged")
     assert "rmse_vx" in lines[0] and len(lines) == 1 + 6
-    for name in ("envelopes.png", "consistency.png", "rmse_hist.png"):
+    for name in ("envelopes.png", "consistency.png", "rmse_hist.png", "coverage.png"):
         assert (out / name).stat().st_size > 0
 
 

@@ -51,7 +51,8 @@ def kernel_env(tmp_path_factory):
 
 
 def test_there_are_notebooks():
-    assert [p.name[:3] for p in NOTEBOOKS] == ["01_", "02_", "03_", "04_"]
+    # 05: a real log, MDF4 with a channel map (issue 17); 06: Magic Formula tyres (issue 20).
+    assert {"01_", "02_", "03_", "04_", "05_", "06_"} <= {p.name[:3] for p in NOTEBOOKS}
 
 
 @pytest.mark.parametrize("path", PARAMS)

@@ -27,12 +27,14 @@ from .estimators import (  # noqa: E402
     estimator_names,
     get_estimator,
     get_estimators,
+    input_nd_model,
     register_estimator,
     run_kinematic,
     run_ls,
     run_nd,
     truth_of,
 )
+from .estimators.smoothed import SmoothedEstimator, smoothed_estimator  # noqa: E402
 from .filters.ekf import (  # noqa: E402
     AbstractDesignModel,
     FilterOptions,
@@ -49,10 +51,13 @@ from .filters.ekf import (  # noqa: E402
 from .filters.models.kinematic import kinematic_estimate  # noqa: E402
 from .filters.models.linear_stochastic import LinearStochasticModel, ls_initial_state  # noqa: E402
 from .filters.models.nd_static import NDStaticModel  # noqa: E402
+from .filters.models.nd_wheel_states import NDWheelStateModel  # noqa: E402
 from .filters.models.nonlinear_deterministic import (  # noqa: E402
     NonlinearDeterministicModel,
     nd_initial_state,
 )
+from .filters.smoother import SmootherResult, smooth  # noqa: E402
+from .vehicle.magic_formula import MagicFormulaParams, magic_formula_forces  # noqa: E402
 from .vehicle.maneuvers import (  # noqa: E402
     MANEUVERS,
     AbstractManeuver,
@@ -90,7 +95,12 @@ from .vehicle.sensors import (  # noqa: E402
 from .vehicle.tire import axle_slip, burckhardt_mu, burckhardt_mu_over_s, tire_forces  # noqa: E402
 from .workflows.logs import LogEstimate, LogRun, estimate, estimate_csv  # noqa: E402
 from .workflows.montecarlo import Dispersion, MonteCarloResult, monte_carlo  # noqa: E402
-from .workflows.reproduction import Reproduction, reproduce, summarize  # noqa: E402
+from .workflows.reproduction import (  # noqa: E402
+    Reproduction,
+    consistency_summary,
+    reproduce,
+    summarize,
+)
 from .workflows.tuning import (  # noqa: E402
     FitResult,
     Trainable,
@@ -128,11 +138,15 @@ __all__ = [
     "FrictionRamp",
     "FrictionStep",
     "KinematicEstimator",
+    "SmoothedEstimator",
+    "SmootherResult",
+    "MagicFormulaParams",
     "LinearStochasticModel",
     "LogEstimate",
     "LogRun",
     "MonteCarloResult",
     "NDStaticModel",
+    "NDWheelStateModel",
     "NonlinearDeterministicModel",
     "PlantOutputs",
     "Reproduction",
@@ -148,7 +162,9 @@ __all__ = [
     "axle_slip",
     "burckhardt_mu",
     "burckhardt_mu_over_s",
+    "consistency_summary",
     "default_nd_model",
+    "input_nd_model",
     "enable_compilation_cache",
     "estimate",
     "estimate_csv",
@@ -157,6 +173,9 @@ __all__ = [
     "fit_in_background",
     "get_estimator",
     "get_estimators",
+    "smooth",
+    "smoothed_estimator",
+    "magic_formula_forces",
     "init_state",
     "initial_state",
     "kinematic_estimate",

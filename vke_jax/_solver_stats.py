@@ -5,6 +5,8 @@ the continuous-time filter (`filters.continuous.ContinuousStats`). The filter co
 import the plant (which imports the simulator), so the shared piece lives here.
 """
 
+import contextlib
+
 import diffrax
 import equinox as eqx
 import jax.numpy as jnp
@@ -105,3 +107,39 @@ def solve_statistics(
         success=success,
         result=jnp.asarray(sol.result._value, jnp.int32),
     )
+
+
+def failure_message(code) -> str:
+    """diffrax's explanation of a solve's result code (`SolveStatistics.result`), the text
+    its `throw=True` would raise with; "success" for 0."""
+    messages = diffrax.RESULTS._index_to_message
+    code = int(code)
+    if 0 <= code < len(messages):
+        return messages[code] or "success"
+    return f"unknown diffrax result code {code}"
+
+
+@contextlib.contextmanager
+def no_host_callbacks():
+    """Trace diffrax solves without equinox's host callbacks: `error_if` checks give NaNs.
+
+    diffrax checks its inputs with `eqx.error_if` (e.g. "saveat.ts must be increasing"),
+    which under a trace is a host callback: JAX never writes a program holding one to the
+    persistent compilation cache. Inside this context, equinox's default error mode is
+    "nan" (the checked value becomes NaN when a check fails, and nothing calls the host);
+    callers check the inputs on the host beforehand and the result flags afterwards. A mode
+    the user set through `EQX_ON_ERROR` other than "raise" (a debugging breakpoint) is
+    kept. Use it around solves with `throw=False`, the same for every trace of a solve
+    (JAX reuses a traced solve for the same static arguments).
+    """
+    import equinox._errors as errors  # the mode `error_if` reads when it is traced
+
+    previous = getattr(errors, "EQX_ON_ERROR", None)
+    if previous != "raise":
+        yield
+        return
+    errors.EQX_ON_ERROR = "nan"
+    try:
+        yield
+    finally:
+        errors.EQX_ON_ERROR = previous

@@ -1,16 +1,22 @@
-"""Opt-in persistent XLA compilation cache, for notebooks and repeated CLI runs.
+"""The persistent XLA compilation cache: on by default in the `vke` CLI, opt-in in Python.
 
 Compiling the filters dominates a short run on a CPU (the ND gradient program takes one to
 two minutes on 2 cores); JAX can keep compiled executables on disk and load them in a new
 process. Tracing and lowering are not cached (tens of seconds for the ND gradient), and
-programs with host callbacks (the plant's input check) are never written.
+programs with host callbacks are never written: the package's compiled pipelines have none
+(failures come back as result flags that the host checks after the run).
+
+The CLI (`cli_compilation_cache`) uses `default_cache_dir()` unless `--no-compile-cache`
+is given or `VKE_JAX_NO_CACHE=1` is set; in Python, call `enable_compilation_cache()`.
 """
 
 import os
+import warnings
 
 import jax
 
 CACHE_ENV = "VKE_JAX_CACHE_DIR"
+NO_CACHE_ENV = "VKE_JAX_NO_CACHE"
 
 
 def default_cache_dir() -> str:
@@ -43,3 +49,33 @@ def enable_compilation_cache(directory: str | None = None, min_compile_time_s: f
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     return directory
+
+
+def cli_compilation_cache(disabled: bool = False) -> str | None:
+    """Turn on the persistent cache for a `vke` command unless told not to.
+
+    Off with `disabled` (`--no-compile-cache`) or with the environment variable
+    `VKE_JAX_NO_CACHE` set to anything but "" or "0". A folder that cannot be created
+    leaves the cache off with a warning (the command still runs, compiling as usual).
+
+    Args:
+        disabled: the command's `--no-compile-cache`.
+
+    Returns:
+        The cache directory, or None when the cache stays off.
+
+    Example:
+        >>> cli_compilation_cache(disabled=True) is None
+        True
+    """
+    if disabled or os.environ.get(NO_CACHE_ENV, "") not in ("", "0"):
+        return None
+    try:
+        return enable_compilation_cache()
+    except OSError as err:
+        warnings.warn(
+            f"persistent compilation cache off: {err}. Set {CACHE_ENV} to a writable folder, "
+            f"or {NO_CACHE_ENV}=1 to silence this.",
+            stacklevel=2,
+        )
+        return None

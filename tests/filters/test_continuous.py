@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from vke_jax.estimators import CONTINUOUS_ND_SUSPENSION_P0, default_nd_model
+from vke_jax.estimators import CONTINUOUS_ND_SUSPENSION_P0, input_nd_model
 from vke_jax.filters.continuous import (
     ContinuousSolveError,
     _error_norm,
@@ -142,7 +142,7 @@ def thesis_traj():
 
 
 def _nd_batch(traj, seeds, offsets=THESIS_OFFSETS, max_steps=200_000):
-    model = default_nd_model()
+    model = input_nd_model()
 
     @jax.jit
     def run(e, key):

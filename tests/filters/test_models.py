@@ -14,7 +14,7 @@ from vke_jax import BurckhardtParams, ThesisManeuver, VehicleParams, simulate
 from vke_jax.estimators import (
     DEFAULT_ND_OPTIONS,
     DEFAULT_ND_SUSPENSION_P0,
-    default_nd_model,
+    input_nd_model,
     run_kinematic,
 )
 from vke_jax.evaluation.metrics import rmse, window_mask
@@ -140,7 +140,7 @@ def test_models_at_the_truth_reproduce_the_plant(traj):
 # One compiled ND program (default model and options) for the true-start and offset runs.
 @pytest.fixture(scope="module")
 def nd_runner(traj):
-    model = default_nd_model()
+    model = input_nd_model()
 
     def make(options):
         @jax.jit

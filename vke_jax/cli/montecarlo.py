@@ -3,11 +3,18 @@
 Writes DIR/metrics.json (batch size, timings, devices and, per estimator, RMSE mean/p95,
 divergences, ANEES/ANIS with their 95% chi-square bounds), DIR/runs.csv (one row per run
 and estimator) and, unless --no-figures, DIR/envelopes.png, DIR/consistency.png and
-DIR/rmse_hist.png.
+DIR/rmse_hist.png. The files are staged in a temporary folder next to DIR and moved in at
+the end (`io.staged_dir`): a failed or interrupted run leaves an existing DIR as it was.
 
 Devices: `--devices K` with K > 1 on CPU sets `jax.config.update("jax_num_cpu_devices", K)`
 at the start of the command, before JAX initialises its backend (afterwards the device count
 is fixed for the life of the process; the command then says so). On a GPU host K counts GPUs.
+
+Many hosts: start the same command on every host with `--coordinator HOST:PORT` (process
+0's address and a free port), `--num-processes N` and `--process-id I` (0..N-1), or with
+`--coordinator auto` under SLURM (`jax.distributed.initialize()` finds all three). Every
+process builds the same batch, runs its share on its `--devices` (per process), and process
+0 writes the files; the others write nothing. Keep every other argument identical.
 """
 
 import argparse
@@ -16,9 +23,10 @@ import time
 
 import numpy as np
 
-from ..io import ensure_writable_dir, write_json
+from ..io import ensure_writable_dir, staged_dir, write_json
 from ..vehicle.maneuvers import MANEUVERS
 from ._args import parse_offsets
+from ._log_files import add_vehicle_argument
 
 NAME = "montecarlo"
 FIGURES = ("envelopes.png", "consistency.png", "rmse_hist.png")
@@ -52,6 +60,22 @@ def add_parser(subparsers) -> None:
     p.add_argument("--out", default="montecarlo", help="output directory (./montecarlo)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--tire", metavar="FILE.tir",
+                   help="a Magic Formula 6.1/6.2 tyre (.tir) for the plant and every tire "
+                   "design model (nd), instead of the thesis' Burckhardt curve")  # fmt: skip
+    add_vehicle_argument(p)
+    dist = p.add_argument_group(
+        "many hosts",
+        "one process per host, all started with the same arguments but --process-id; "
+        "process 0 writes the files",
+    )
+    dist.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                      help="process 0's address and a free port, or 'auto' under SLURM "
+                      "(jax.distributed.initialize() without arguments)")  # fmt: skip
+    dist.add_argument("--num-processes", type=int, default=None, metavar="N",
+                      help="number of processes (with HOST:PORT)")  # fmt: skip
+    dist.add_argument("--process-id", type=int, default=None, metavar="I",
+                      help="this process's index, 0..N-1 (with HOST:PORT)")  # fmt: skip
     p.set_defaults(run=run)
 
 
@@ -126,6 +150,11 @@ def run(args: argparse.Namespace) -> int:
     """Run `vke montecarlo`."""
     # First: the device count (only possible before JAX's backend starts), then the checks.
     set_cpu_devices(args.devices)
+    from ..workflows.montecarlo import distributed
+
+    # Also before the backend starts: join the other processes (a no-op without them).
+    several = distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    writer = distributed.is_writer()
     from ..estimators import estimator_names
     from ..io.montecarlo import write_runs_csv
     from ..workflows.montecarlo import monte_carlo
@@ -136,16 +165,30 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--estimators: unknown {unknown}; choose from {','.join(known)}.")
     if args.keep < 0:
         raise ValueError(f"--keep must be >= 0, got {args.keep}.")
-    out = ensure_writable_dir(args.out)
+    out = ensure_writable_dir(args.out) if writer else args.out
     e, seeds, how = _batch(args)
     maneuver = MANEUVERS[args.maneuver]()
+    from ..estimators import get_estimators
+    from ._log_files import vehicle_options
+    from ._tire import load_tire, with_tire
+
+    vehicle, tire, estimators, vehicle_record = vehicle_options(
+        args, args.estimators, tire_of=lambda v: load_tire(args, v))  # fmt: skip
+    estimators = estimators if tire is None else with_tire(get_estimators(estimators), tire)
     start = time.perf_counter()
     result = monte_carlo(
-        e, seeds, estimators=args.estimators, maneuver=maneuver, devices=args.devices,
+        e, seeds, estimators=estimators, maneuver=maneuver, vehicle=vehicle, tire=tire,
+        devices=None if several else args.devices,  # several: every device of every process
         chunk_size=args.chunk, keep=args.keep, rate=args.rate, duration=args.duration,
         progress=not args.no_progress,
     )  # fmt: skip
     wall_s = time.perf_counter() - start
+    if not writer:
+        import jax
+
+        print(f"process {jax.process_index()} of {jax.process_count()}: ran its share of "
+              f"{result.runs} runs; process 0 writes {args.out}")  # fmt: skip
+        return 0
     metrics = {
         "runs": result.runs,
         "wall_s": wall_s,
@@ -161,10 +204,14 @@ def run(args: argparse.Namespace) -> int:
         "window": list(result.window),
         "per_estimator": result.summary(),
     }
-    write_json(os.path.join(out, "metrics.json"), metrics)
-    write_runs_csv(os.path.join(out, "runs.csv"), result)
-    if not args.no_figures:
-        save_figures(result, out)
+    if vehicle_record is not None:  # --vehicle: the car the plant and the filters ran with
+        metrics["vehicle"] = vehicle_record
+    # Staged: a failure while writing leaves an existing --out folder as it was.
+    with staged_dir(out) as stage:
+        write_json(os.path.join(stage, "metrics.json"), metrics)
+        write_runs_csv(os.path.join(stage, "runs.csv"), result)
+        if not args.no_figures:
+            save_figures(result, stage)
     print(
         f"{result.runs} runs on {result.devices} device(s): compile {result.compile_s:.1f} s, "
         f"{metrics['runs_per_s'] or 0:.1f} runs/s; wrote {out}/metrics.json, {out}/runs.csv"

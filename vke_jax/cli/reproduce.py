@@ -7,12 +7,13 @@ import time
 from .._constants import WINDOW
 from ..estimators import estimator_names, get_estimator, get_estimators
 from ..filters.continuous import FORMS, ContinuousOptions
-from ..io import atomic_open, ensure_writable_dir, load_filter_params, write_json
+from ..io import atomic_open, ensure_writable_dir, load_filter_params, staged_dir, write_json
 from ..plots import save_figures
 from ..plots.reproduction import reproduction_figures
 from ..workflows.report import summary_dict, summary_markdown
 from ..workflows.reproduction import MODES, THESIS_ESTIMATORS, THESIS_OFFSETS, reproduce, summarize
 from ._args import parse_names, parse_offsets
+from ._tire import add_tire_arguments, load_tire, tire_label, with_tire
 
 NAME = "reproduce"
 
@@ -38,6 +39,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--out", default="reproduction", help="output directory (./reproduction)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--params", help="params.json from `vke tune`: replaces that filter's model")
+    add_tire_arguments(p)  # the plant's and every tire design model's (ND) tyre
     p.add_argument("--mode", choices=MODES, default=MODES[0],
                    help="integration of the LS/ND filters: continuous-discrete (default) or "
                    "continuous (the thesis' Kalman-Bucy ODE; also runs the default for a "
@@ -82,9 +84,13 @@ def run(args: argparse.Namespace) -> int:
 
     if args.params:
         estimators = with_params(estimators, args.params, say)
+    tire = load_tire(args)
+    if tire is not None:
+        estimators = with_tire(estimators, tire)
+        say(f"plant and tire design models: {tire_label(args)}")
     continuous, solver, discrete = None, None, None
     common = {"estimators": estimators, "seeds": args.seeds, "offsets": args.offsets,
-              "rate": args.rate, "progress": say}  # fmt: skip
+              "rate": args.rate, "progress": say, "tire": tire}  # fmt: skip
     if args.mode == "continuous":
         continuous = ContinuousOptions(rtol=args.rtol, atol=args.atol, form=args.form,
                                        max_steps=args.max_steps)  # fmt: skip
@@ -101,12 +107,13 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_figures:
         say("drawing figures")
         figures = reproduction_figures(rep)
-    # Everything is computed before the first file is written, and summary.json (what
-    # scripts read) comes last: a failure leaves no summary.json without its summary.md.
-    save_figures(figures, out)
+    # Everything is computed before the first file is written, into a staged folder that
+    # is moved into --out at the end: a failure leaves an existing --out as it was.
     markdown = summary_markdown(summary, estimators, time.perf_counter() - start)
-    with atomic_open(os.path.join(out, "summary.md")) as handle:
-        handle.write(markdown)
-    write_json(os.path.join(out, "summary.json"), summary)
+    with staged_dir(out) as stage:
+        save_figures(figures, stage)
+        with atomic_open(os.path.join(stage, "summary.md")) as handle:
+            handle.write(markdown)
+        write_json(os.path.join(stage, "summary.json"), summary)
     say(f"wrote {out}/summary.json, {out}/summary.md" + ("" if args.no_figures else " and figures"))
     return 0

@@ -5,12 +5,15 @@ import os
 
 import numpy as np
 
-from .._constants import ESTIMATE_NAMES
+from .._constants import ESTIMATE_NAMES, WINDOW
 from ..estimators import estimator_names, get_estimator
-from ..io import ensure_writable_dir, save_filter_params, write_json
+from ..io import ensure_writable_dir, save_filter_params, staged_dir, write_json
 from ..plots import save_figures
 from ..plots.tuning import plot_history
 from ..workflows.tuning import INIT_KEYS, TUNE_TARGETS, run_tuning
+from ..workflows.tuning.presets import DEFAULT_TIRE_KEYS
+from ._args import parse_names
+from ._tire import load_tire
 
 NAME = "tune"
 
@@ -55,6 +58,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--e", type=float, default=0.5, help="initial offset of the filters (0.5)")
     p.add_argument("--rate", type=float, default=1000.0, help="sensor rate [Hz] (1000)")
     p.add_argument("--duration", type=float, default=3.0, help="run length [s] (3)")
+    p.add_argument("--tire", metavar="FILE.tir",
+                   help="a Magic Formula 6.1/6.2 tyre (.tir) for the simulated plant and the "
+                   "filter's design model; with --tune tire its coefficients are tuned and "
+                   "written as tire.tir (instead of params.json)")  # fmt: skip
+    p.add_argument("--tire-coefficients", type=parse_names, default=DEFAULT_TIRE_KEYS,
+                   metavar="KEYS", help="--tune tire: the .tir coefficients to fit, the rest "
+                   f"frozen ({','.join(DEFAULT_TIRE_KEYS)}: what the sensors see)")  # fmt: skip
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=run)
@@ -138,27 +148,53 @@ def _check(args: argparse.Namespace) -> None:
         raise ValueError("--test-seeds must be >= 1: the report always gives held-out figures.")
     if args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}.")
+    if not (np.isfinite(args.rate) and args.rate > 0):
+        raise ValueError(f"--rate must be > 0 Hz, got {args.rate}.")
+    # The losses and the report average over the thesis window: a run that ends before
+    # the window holds no sample of it.
+    if not (np.isfinite(args.duration) and args.duration > WINDOW[0] + 2.0 / args.rate):
+        raise ValueError(
+            f"--duration {args.duration:g} s ends before the tuning window, which starts at "
+            f"t = {WINDOW[0]:g} s (the filters' start-up is left out); use --duration > "
+            f"{WINDOW[0]:g}, e.g. the default 3."
+        )
 
 
 def run(args: argparse.Namespace) -> int:
     """Run `vke tune`."""
     _check(args)
+    tire = load_tire(args)
+    if tire is not None and set(args.tune) != {"tire"}:
+        # params.json holds Burckhardt's c1, c2, c3: a tuned MF model is saved as tire.tir.
+        raise ValueError("with --tire, vke tune tunes the tyre only (--tune tire): params.json "
+                         "holds a Burckhardt tire, so Q, R or lambda noise tuned with a Magic "
+                         "Formula tyre could not be saved.")  # fmt: skip
+    if "tire" in args.tune and tire is None:
+        raise ValueError("--tune tire needs the Magic Formula tyre to start from: --tire FILE.tir.")
     out = ensure_writable_dir(args.out)
     outcome = run_tuning(
         args.filter, args.tune, loss=args.loss, init=args.init, scales=args.scales,
         nll_dof=args.nll_dof, smoothing_s=args.smooth_wheel_speeds, gradient=args.gradient,
         train_seeds=args.train_seeds, test_seeds=args.test_seeds, steps=args.steps,
         learning_rate=args.lr, e=args.e, rate=args.rate, duration=args.duration,
-        progress=not args.no_progress, log=print,
+        progress=not args.no_progress, log=print, tire=tire,
+        tire_keys=args.tire_coefficients,
     )  # fmt: skip
     result, report = outcome.result, outcome.report
     # The figure first: a failure drawing it then leaves no params.json without it.
     figure = plot_history(result.history, outcome.trainables)
-    save_filter_params(os.path.join(out, "params.json"), outcome.estimator, result.params)
-    write_json(os.path.join(out, "report.json"), report)
-    save_figures({"tuning.png": figure}, out, dpi=100)
+    written = "tire.tir" if tire is not None else "params.json"
+    # Staged: a failure while writing leaves an existing --out folder as it was.
+    with staged_dir(out) as stage:
+        if tire is not None:
+            result.params.tire.to_tir(os.path.join(stage, "tire.tir"))
+        else:
+            save_filter_params(os.path.join(stage, "params.json"), outcome.estimator,
+                               result.params)  # fmt: skip
+        write_json(os.path.join(stage, "report.json"), report)
+        save_figures({"tuning.png": figure}, stage, dpi=100)
     print(f"{result.message}; held-out loss {report['test']['before']:.4g} -> "
-          f"{report['test']['after']:.4g}; wrote {out}/params.json, report.json, "
+          f"{report['test']['after']:.4g}; wrote {out}/{written}, report.json, "
           "tuning.png")  # fmt: skip
     if not result.ok:
         print(f"vke tune: error: {result.message}")

@@ -14,10 +14,12 @@ from .linear_stochastic import run_ls
 from .nonlinear_deterministic import (
     CONTINUOUS_ND_SUSPENSION_P0,
     DEFAULT_ND_OPTIONS,
+    DEFAULT_ND_Q,
     DEFAULT_ND_Q_LAMBDA,
     DEFAULT_ND_SUSPENSION_P0,
     THESIS_ND_OPTIONS,
     default_nd_model,
+    input_nd_model,
     run_nd,
     thesis_nd_model,
 )
@@ -26,6 +28,7 @@ from .registry import estimator_names, get_estimator, get_estimators, register_e
 __all__ = [
     "CONTINUOUS_ND_SUSPENSION_P0",
     "DEFAULT_ND_OPTIONS",
+    "DEFAULT_ND_Q",
     "DEFAULT_ND_Q_LAMBDA",
     "DEFAULT_ND_SUSPENSION_P0",
     "LOG_PRIOR_VAR",
@@ -38,6 +41,7 @@ __all__ = [
     "estimator_names",
     "get_estimator",
     "get_estimators",
+    "input_nd_model",
     "plant_truth",
     "record_signals",
     "register_estimator",

@@ -226,13 +226,17 @@ class FilterEstimator(AbstractEstimator):
             to apply state bounds after (None: `P0`).
         thesis_filter: which of the thesis' two filters ("ls", "nd") this is a version of,
             for comparisons with the thesis' own numbers (its Table 3); None: neither.
+        unobservable: outputs (names among `ESTIMATE_NAMES` and "lam") that no
+            measurement informs, so their variance stays at the prior's: their std is
+            reported as NaN (static; e.g. ("vx", "vy") for the LS filter), the estimate is
+            kept.
 
     Example:
         >>> from vke_jax import default_nd_model, get_estimator
         >>> nd = get_estimator("nd")
         >>> slow = nd.replace(name="nd_slow", model=default_nd_model(q_lambda=1e-4))
         >>> slow.name, slow.reported[:3], len(slow.nees_states)
-        ('nd_slow', ('vx', 'vy', 'r'), 8)
+        ('nd_slow', ('vx', 'vy', 'r'), 10)
     """
 
     name: str = eqx.field(static=True)
@@ -246,6 +250,13 @@ class FilterEstimator(AbstractEstimator):
     continuous_suspension_P0: float | None = None
     thesis_filter: str | None = eqx.field(static=True, default=None)
     description: str = eqx.field(static=True, default="")
+    unobservable: tuple[str, ...] = eqx.field(static=True, default=())
+
+    def __check_init__(self):
+        unknown = [n for n in self.unobservable if n not in (*ESTIMATE_NAMES, "lam")]
+        if unknown:
+            raise ValueError(f"unobservable names {unknown} are not among "
+                             f"{[*ESTIMATE_NAMES, 'lam']}.")  # fmt: skip
 
     @property
     def signal_names(self):
@@ -300,9 +311,14 @@ class FilterEstimator(AbstractEstimator):
             std = result.outputs_std[:, : len(ESTIMATE_NAMES)]
         else:
             estimate, std = table(result.outputs), table(result.outputs_std)
+        lam_std = _column(result.outputs_std, names, "lam", T)
+        if self.unobservable:  # a prior's std says nothing: NaN, "no information"
+            hide = jnp.asarray([n in self.unobservable for n in ESTIMATE_NAMES])
+            std = jnp.where(hide[None, :], jnp.nan, std)
+            lam_std = jnp.full_like(lam_std, jnp.nan) if "lam" in self.unobservable else lam_std
         return EstimatorRun(
             estimate, std, result.diverged, _column(result.outputs, names, "lam", T),
-            _column(result.outputs_std, names, "lam", T), result, stats,
+            lam_std, result, stats,
         )  # fmt: skip
 
     def offset_prior(self, e, traj, *, continuous: bool = False):

@@ -1,9 +1,14 @@
 """The nonlinear deterministic (ND) EKF as an estimator, with the robust default settings.
 
-`DEFAULT_ND_OPTIONS`, `DEFAULT_ND_Q_LAMBDA` and the model's wheel-speed noise are the
-robust ND defaults (see `docs/model.md`, "Robust ND start"), all from the thesis' x0 and
-P0 = 1e6 I; `THESIS_ND_OPTIONS` with `thesis_nd_model()` is the plain one-update-per-sample
-EKF that the thesis' discrete equivalent would be (`estimators.nd_thesis`).
+The registered "nd" is the consistent ND filter: the wheel speeds are states measured with
+their noise (`NDWheelStateModel`, errors in variables) with the process noise
+`DEFAULT_ND_Q` (docs/model.md, "Honest uncertainty"), and the robust start
+`DEFAULT_ND_OPTIONS` (docs/model.md, "Robust ND start"), from the thesis' x0 and
+P0 = 1e6 I. "nd_inputs" is the previous default: the thesis' 8-state model with the measured
+wheel speeds as inputs (`input_nd_model`: their noise in the innovation covariance, a lambda
+random walk `DEFAULT_ND_Q_LAMBDA`), accurate but with a covariance many times too small.
+`THESIS_ND_OPTIONS` with `thesis_nd_model()` is the plain one-update-per-sample EKF that the
+thesis' discrete equivalent would be (`estimators.nd_thesis`).
 """
 
 import functools
@@ -11,6 +16,7 @@ import functools
 from .._types import Array, Float, ScalarLike
 from ..filters.continuous import ContinuousOptions
 from ..filters.ekf import FilterOptions
+from ..filters.models.nd_wheel_states import WHEEL_STATE_NAMES, NDWheelStateModel
 from ..filters.models.nonlinear_deterministic import NonlinearDeterministicModel
 from ..vehicle.plant import Trajectory
 from ._base import EstimatorRun, FilterEstimator
@@ -24,8 +30,19 @@ from ._base import EstimatorRun, FilterEstimator
 # wrong lambda (docs/model.md, "Robust ND start").
 DEFAULT_ND_OPTIONS = FilterOptions(splits=12, split_samples=20, split_ratio=5.0, constrain=True)
 THESIS_ND_OPTIONS = FilterOptions()
-# Random-walk intensity of lambda [1/s] in the default ND filter (the thesis uses 0).
+# Random-walk intensity of lambda [1/s] in the ND filters with wheel-speed inputs
+# ("nd_inputs", "nd_static"; the thesis uses 0).
 DEFAULT_ND_Q_LAMBDA = 0.01
+# Process-noise spectral density of the default ND filter ("nd", `NDWheelStateModel`), per
+# state [SI units squared per second]: white noise on vx, vy and r (the body equations' model
+# error), a trace on the suspension states (their variance would otherwise decay to a
+# denormal: the damped suspension forgets its start), the wheel-slip changes the ND model
+# cannot explain without the brake torque, and lambda's random walk. Chosen by a grid over
+# the thesis manoeuvre and refined with `vke tune --loss nees` (docs/model.md, "Honest
+# uncertainty", gives the provenance).
+DEFAULT_ND_Q = {"vx": 3e-5, "vy": 3e-4, "r": 1e-6, "z_s": 1e-6, "z_s_dot": 1e-4,
+                "theta": 1e-6, "theta_dot": 1e-4, "omega_f": 15.0, "omega_r": 15.0,
+                "lam": 1.0}  # fmt: skip
 # Prior variance of the suspension states (z_s, z_s_dot, theta, theta_dot) in the default ND
 # filter: None is the thesis' 1e6, like every other state (the bounds above do the work).
 DEFAULT_ND_SUSPENSION_P0 = None
@@ -35,8 +52,24 @@ DEFAULT_ND_SUSPENSION_P0 = None
 CONTINUOUS_ND_SUSPENSION_P0 = 1.0
 
 
-def default_nd_model(**kwargs) -> NonlinearDeterministicModel:
-    """The default ND design model: thesis values plus `DEFAULT_ND_Q_LAMBDA` on lambda.
+def default_nd_model(**kwargs) -> NDWheelStateModel:
+    """The default ND design model: wheel speeds as states, process noise `DEFAULT_ND_Q`.
+
+    Args:
+        **kwargs: keywords of `NDWheelStateModel` (Q, q_lambda, q_wheel, R, tire, ...).
+
+    Example:
+        >>> model = default_nd_model(q_lambda=0.1)
+        >>> float(model.Q[9, 9]), float(model.Q[7, 7])
+        (0.1, 15.0)
+    """
+    kwargs.setdefault("Q", tuple(DEFAULT_ND_Q[n] for n in WHEEL_STATE_NAMES))
+    return NDWheelStateModel(**kwargs)
+
+
+def input_nd_model(**kwargs) -> NonlinearDeterministicModel:
+    """The ND design model with measured wheel-speed inputs ("nd_inputs"): thesis values
+    plus `DEFAULT_ND_Q_LAMBDA` on lambda and the wheel-speed noise in S.
 
     Args:
         **kwargs: keywords of `NonlinearDeterministicModel` (q_lambda, Q, R, tire, ...).
@@ -52,10 +85,15 @@ def thesis_nd_model(**kwargs) -> NonlinearDeterministicModel:
 
 
 DESCRIPTION = (
-    "8-state ND EKF, thesis x0 and P0 = 1e6 I with the robust start: split first updates, the "
-    "suspension states' and lambda's physical bounds applied by PDF truncation, wheel-speed "
-    "noise in the innovation covariance, lambda random walk; in continuous mode the bounds "
-    "become a prior variance of 1 on the suspension states"
+    "10-state ND EKF with the wheel speeds as states measured with their noise and a process "
+    "noise tuned for consistency; thesis x0 and P0 = 1e6 I with the robust start: split first "
+    "updates, the suspension states' and lambda's physical bounds applied by PDF truncation; "
+    "in continuous mode the bounds become a prior variance of 1 on the suspension states"
+)
+INPUTS_DESCRIPTION = (
+    "8-state ND EKF with the measured wheel speeds as inputs (their noise in the innovation "
+    "covariance and the outputs' std), lambda random walk, the robust start of nd; accurate, "
+    "but its covariance is many times too small (the previous default)"
 )
 
 
@@ -71,12 +109,22 @@ def nd_estimator() -> FilterEstimator:
     )  # fmt: skip
 
 
+@functools.cache
+def nd_inputs_estimator() -> FilterEstimator:
+    """The registered "nd_inputs" estimator: the ND EKF with wheel-speed inputs (the default
+    before the wheel speeds became states)."""
+    return nd_estimator().replace(
+        name="nd_inputs", label="ND EKF (wheel-speed inputs)", color="tab:purple",
+        model=input_nd_model(), description=INPUTS_DESCRIPTION,
+    )  # fmt: skip
+
+
 def run_nd(
     traj: Trajectory,
     z: Float[Array, "T 5"],
     e: ScalarLike,
     *,
-    model: NonlinearDeterministicModel | None = None,
+    model: NDWheelStateModel | NonlinearDeterministicModel | None = None,
     options: FilterOptions | None = None,
     suspension_P0: ScalarLike | None = DEFAULT_ND_SUSPENSION_P0,
     continuous: ContinuousOptions | None = None,

@@ -2,8 +2,11 @@
 
 `get_estimator(name)` gives the registered estimator, `register_estimator(est)` adds one
 (under `est.name`), `estimator_names()` lists them in registration order. The package
-registers the thesis' four (`kinematic`, `ls`, `nd`, `nd_thesis`) and `nd_static`, the ND
-filter with static load transfer.
+registers the thesis' four (`kinematic`, `ls`, `nd`, `nd_thesis`), `nd_inputs` (the ND
+filter with wheel-speed inputs, the default before the wheel speeds became states),
+`nd_static`, the ND filter with static load transfer, `ls_tuned`, the LS filter with
+honest force covariances, and `nd_rts`, `ls_rts`, the RTS smoothers of the ND and LS
+filters (`estimators.smoothed`, for records analysed offline).
 
 Example:
     >>> from vke_jax import estimator_names, get_estimator
@@ -17,10 +20,11 @@ from collections.abc import Callable
 
 from ._base import AbstractEstimator
 from .kinematic import KINEMATIC
-from .linear_stochastic import ls_estimator
+from .linear_stochastic import ls_estimator, ls_tuned_estimator
 from .nd_static import nd_static_estimator
 from .nd_thesis import nd_thesis_estimator
-from .nonlinear_deterministic import nd_estimator
+from .nonlinear_deterministic import nd_estimator, nd_inputs_estimator
+from .smoothed import ls_rts_estimator, nd_rts_estimator
 
 # name -> estimator, or a factory of the package's own estimators, called on first use
 # (building their models at import would start JAX's backend).
@@ -110,5 +114,9 @@ _REGISTRY.update(
     ls=ls_estimator,
     nd=nd_estimator,
     nd_thesis=nd_thesis_estimator,
+    nd_inputs=nd_inputs_estimator,
     nd_static=nd_static_estimator,
+    ls_tuned=ls_tuned_estimator,
+    nd_rts=nd_rts_estimator,
+    ls_rts=ls_rts_estimator,
 )

@@ -7,7 +7,10 @@ the normalised innovation squared NIS_k = y_k^T S_k^{-1} y_k (`FilterResult.nis`
 chi-square with m. Averaged over N independent runs (ANEES, ANIS), N * ANEES_k is
 chi-square with N n degrees of freedom, which gives the two-sided bounds of `chi2_bounds`
 (Bar-Shalom, Li and Kirubarajan, "Estimation with Applications to Tracking and Navigation",
-2001, section 5.4).
+2001, section 5.4). The coverage of the reported standard deviations (`coverage_sums`,
+`coverage_table`, `coverage_stats`) asks the same per quantity: the share of samples with
+|error| <= 3 std (99.7% for a consistent Gaussian filter) and the mean of (error / std)^2
+(1 for a consistent filter), as `vke reproduce` and `vke montecarlo` report them.
 
 Everything except `chi2_bounds` is pure `jnp` on one run and `jit`s/`vmap`s; the solves use
 the unrolled Cholesky of `vke_jax._linalg` (a LAPACK call inside a sharded batch can
@@ -25,8 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._constants import ESTIMATE_NAMES
 from .._linalg import cho_solve_unrolled, cholesky_unrolled, symmetrize
-from .._types import Array, Bool, Float, ScalarLike
+from .._types import Array, ArrayLike, Bool, Float, ScalarLike
 
 
 def nees_step(err: Float[Array, " n"], P: Float[Array, "n n"]) -> Float[Array, ""]:
@@ -191,3 +195,142 @@ def tracking_rmse(
     """RMSE of one signal over the samples where `mask` is True (e.g. lambda tracking)."""
     w = mask.astype(estimate.dtype)
     return jnp.sqrt(jnp.sum(w * (estimate - truth) ** 2) / jnp.sum(w))
+
+
+# ------------------------------------------------- coverage of the reported standard deviations
+
+# The quantities whose standard deviation a report judges: `ESTIMATE_NAMES` and lambda.
+COVERAGE_NAMES = (*ESTIMATE_NAMES, "lam")
+# |error| <= COVERAGE_SIGMAS std counts as covered (99.73% for a consistent Gaussian filter).
+COVERAGE_SIGMAS = 3.0
+
+
+def coverage_sums(
+    err: Float[Array, "T k"], std: Float[Array, "T k"], mask: Bool[Array, " T"]
+) -> tuple[Float[Array, " k"], Float[Array, " k"], Float[Array, " k"]]:
+    """Per column, over the samples where `mask` holds: (covered, sum of z^2, counted).
+
+    A sample counts where `mask` is True and both the error and the std are finite (a NaN
+    std means "not reported" or "unobservable"); it is covered when |err| <= 3 std, and
+    z = err / std. Pure `jnp` on one run: the sums of several runs add up, which is how a
+    Monte-Carlo batch pools them without keeping any (T, k) series (`coverage_table`).
+
+    Args:
+        err: (T, k) estimate - truth, in the quantities' units. std: (T, k) the reported
+            standard deviations, same units. mask: (T,) the samples to judge (a window).
+
+    Returns:
+        ((k,) covered samples, (k,) sum of z^2, (k,) counted samples), as floats.
+
+    Example:
+        >>> import jax.numpy as jnp
+        >>> err = jnp.array([[0.5], [4.0], [1.0]]); std = jnp.ones((3, 1))
+        >>> [a.tolist() for a in coverage_sums(err, std, jnp.array([True, True, False]))]
+        [[1.0], [16.25], [2.0]]
+    """
+    counted = mask[:, None] & jnp.isfinite(err) & jnp.isfinite(std)
+    safe_err = jnp.where(counted, err, 0.0)
+    safe_std = jnp.where(counted, std, 1.0)
+    covered = counted & (jnp.abs(safe_err) <= COVERAGE_SIGMAS * safe_std)
+    # A zero std with an error is an infinite z (the claim "exact" was wrong).
+    z2 = jnp.where(counted, (safe_err / jnp.where(safe_std > 0, safe_std, jnp.nan)) ** 2, 0.0)
+    z2 = jnp.where(counted & (safe_std <= 0), jnp.where(safe_err == 0, 0.0, jnp.inf), z2)
+    as_float = err.dtype
+    return (jnp.sum(covered, axis=0).astype(as_float), jnp.sum(z2, axis=0),
+            jnp.sum(counted, axis=0).astype(as_float))  # fmt: skip
+
+
+def coverage_table(
+    names: tuple[str, ...],
+    covered: np.ndarray,
+    z2: np.ndarray,
+    counted: np.ndarray,
+    ok: np.ndarray,
+) -> dict[str, dict[str, float]]:
+    """{name: {"cover3", "msz"}} pooled over the good runs from per-run `coverage_sums`.
+
+    cover3 is the share of counted samples (all good runs, the window) with |error| <= 3
+    std; msz the mean of (error / std)^2 over the same samples (1 for a consistent filter).
+    A quantity with no counted sample (its std NaN everywhere: not reported, or
+    unobservable) is absent.
+
+    Args:
+        names: the k quantities' names (a subset of `COVERAGE_NAMES`, say).
+        covered, z2, counted: (N, k) per-run sums from `coverage_sums`.
+        ok: (N,) bool, the runs to pool (the ones that did not diverge).
+
+    Raises:
+        ValueError: no run to pool (all N runs diverged, or N = 0).
+
+    Example:
+        >>> import numpy as np
+        >>> one = np.ones((2, 1))
+        >>> coverage_table(("vx",), one, 2 * one, 2 * one, np.array([True, True]))
+        {'vx': {'cover3': 0.5, 'msz': 1.0}}
+    """
+    ok = np.asarray(ok, bool).reshape(-1)
+    if not ok.any():
+        raise ValueError(
+            f"no consistency report over {ok.size} runs that all diverged (or none at all): "
+            "the errors of a diverged filter say nothing about its covariance; look at the "
+            "divergence reasons, or run more seeds or a milder batch."
+        )
+    covered, z2, counted = (np.asarray(a, float)[ok].sum(axis=0) for a in (covered, z2, counted))
+    out = {}
+    for j, name in enumerate(names):
+        if counted[j] > 0:
+            out[name] = {"cover3": float(covered[j] / counted[j]),
+                         "msz": float(z2[j] / counted[j])}  # fmt: skip
+    return out
+
+
+def check_window_samples(ts: np.ndarray, window: tuple[float, float]) -> np.ndarray:
+    """The (T,) mask of `window` on the times `ts`, checked to hold at least one sample.
+
+    Raises:
+        ValueError: the window holds no sample (e.g. it lies outside the run).
+    """
+    ts = np.asarray(ts, float)
+    mask = (ts >= window[0]) & (ts <= window[1])
+    if not mask.any():
+        span = f"[{ts[0]:g}, {ts[-1]:g}] s" if ts.size else "no samples"
+        raise ValueError(
+            f"the window [{window[0]:g}, {window[1]:g}] s holds no sample of the run (t in "
+            f"{span}): no consistency can be computed; choose a window inside the run."
+        )
+    return mask
+
+
+def coverage_stats(
+    err: Float[ArrayLike, "*runs T"],
+    std: Float[ArrayLike, "*runs T"],
+    mask: Bool[ArrayLike, " T"],
+) -> dict[str, float]:
+    """{"cover3", "msz"} of one quantity over all runs and the samples of `mask`.
+
+    Args:
+        err: (..., T) errors of any number of runs (estimate - truth). std: (..., T) the
+            reported standard deviations (NaN samples are not counted). mask: (T,).
+
+    Raises:
+        ValueError: the mask holds no sample, or no sample has a finite std and error.
+
+    Example:
+        >>> import numpy as np
+        >>> err = np.array([[0.5, 4.0], [1.0, -1.0]]); std = np.ones((2, 2))
+        >>> coverage_stats(err, std, np.array([True, True]))
+        {'cover3': 0.75, 'msz': 4.5625}
+    """
+    mask = np.asarray(mask, bool)
+    if not mask.any():
+        raise ValueError("the mask holds no sample: choose a window inside the run.")
+    err = np.asarray(err, float)
+    std = np.broadcast_to(np.asarray(std, float), err.shape)
+    # Each run is one column of coverage_sums: one call for all of them.
+    cols = [a.reshape(-1, mask.shape[0]).T for a in (err, std)]
+    sums = coverage_sums(jnp.asarray(cols[0]), jnp.asarray(cols[1]), jnp.asarray(mask))
+    covered, z2, counted = (np.asarray(a).sum().reshape(1, 1) for a in sums)  # (runs 1, k 1)
+    table = coverage_table(("q",), covered, z2, counted, np.ones(1, bool))
+    if "q" not in table:
+        raise ValueError("no sample with a finite error and std inside the mask.")
+    return table["q"]

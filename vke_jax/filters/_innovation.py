@@ -169,10 +169,28 @@ def innovation_terms(
 def output_moments(
     model, x: Float[Array, " n"], P: Float[Array, "n n"], u: Float[Array, " p"]
 ) -> tuple[Float[Array, " k"], Float[Array, " k"]]:
-    """The reported outputs y = g(x, u) and their std sqrt(diag(J P J^T)), J = dg/dx."""
+    """The reported outputs y = g(x, u) and their std by linearisation.
+
+    Var(y) = J P J^T + D Sigma_u D^T with J = dg/dx and, for a model with measured inputs
+    (`input_noise` not None), D = dg/du: an output computed from a measured input (the ND
+    forces from the measured wheel speeds) carries that input's noise besides the state's
+    uncertainty. The cross-covariance of the posterior with the current input's noise is
+    neglected (a design model that needs it exactly carries the input as a state).
+
+    Args:
+        model: the design model. x: (n,) state. P: (n, n) its covariance. u: (p,) input.
+
+    Returns:
+        (y (k,), std (k,)) in the outputs' units.
+    """
+    Sigma_u = model.input_noise()
     y = model.outputs(x, u)
-    J = jax.jacfwd(model.outputs)(x, u)
-    y_var = jnp.einsum("kn,nm,km->k", J, P, J)
+    if Sigma_u is None:
+        J = jax.jacfwd(model.outputs)(x, u)
+        y_var = jnp.einsum("kn,nm,km->k", J, P, J)
+    else:
+        J, D = jax.jacfwd(model.outputs, argnums=(0, 1))(x, u)
+        y_var = jnp.einsum("kn,nm,km->k", J, P, J) + jnp.einsum("kp,pq,kq->k", D, Sigma_u, D)
     return y, jnp.sqrt(jnp.maximum(y_var, 0.0))
 
 

@@ -5,7 +5,8 @@ the process-noise input map L(x, u) and the noise covariances. The core:
 
 - predicts between samples: the state by RK4 on f, the covariance by the discrete
   propagation P <- Phi P Phi^T + Qd with Phi = I + A h + (A h)^2/2 and
-  Qd = G h + (A G + G A^T) h^2/2, G = L Q L^T (the second-order Taylor/Van Loan
+  Qd = G h + (A G + G A^T) h^2/2 (or its positive semi-definite midpoint form, the
+  model's `noise_discretisation`), G = L Q L^T (the second-order Taylor/Van Loan
   discretisation of P_dot = A P + P A^T + L Q L^T), over `substeps` sub-intervals;
 - updates at each sample in Joseph form with Cholesky solves, optionally iterated
   (Gauss-Newton, the iterated EKF), and keeps P symmetric;
@@ -95,6 +96,18 @@ class AbstractDesignModel(eqx.Module):
         B Sigma_u B^T dt^2 (B = df/du, the input held over dt) to the prediction.
         """
         return None
+
+    @property
+    def noise_discretisation(self) -> str:
+        """How the core discretises the process noise over a (sub)step h (static):
+
+        - "taylor": Qd = G h + (A G + G A^T) h^2 / 2 (the second-order Taylor series of
+          Van Loan's integral; indefinite when a state without noise is coupled to a noisy
+          one strongly enough, e.g. vx to a noisy wheel speed at a low sample rate);
+        - "midpoint": Qd = h Phi(h/2) G Phi(h/2)^T with Phi(h/2) = I + A h/2, equal to
+          second order and positive semi-definite by construction.
+        """
+        return "taylor"
 
     def noise_input(self, x: Float[Array, " n"], u: Float[Array, " p"]) -> Float[Array, "n q"]:
         """L = df/dw; the identity unless a model says otherwise."""
@@ -267,17 +280,43 @@ def predict(
     Returns:
         (x, P) at the end of the interval.
     """
+    return _predict(model, x, P, u, dt, substeps, transition=False)
+
+
+def predict_with_transition(
+    model: AbstractDesignModel,
+    x: Float[Array, " n"],
+    P: Float[Array, "n n"],
+    u: Float[Array, " p"],
+    dt: Float[Array, ""],
+    *,
+    substeps: int = 1,
+) -> tuple[Float[Array, " n"], Float[Array, "n n"], Float[Array, "n n"]]:
+    """`predict`, and the transition matrix of its covariance propagation.
+
+    Phi is the product Phi_s ... Phi_1 of the substeps' Phi (the last substep's on the
+    left), so that the predicted P equals Phi P Phi^T + Qd with Qd the prediction of P = 0
+    (A and G depend on x only). The smoother's gain P Phi^T P_pred^-1 needs it. (x, P) are
+    the numbers `predict` gives.
+
+    Returns:
+        (x, P, Phi) at the end of the interval; Phi (n, n).
+    """
+    return _predict(model, x, P, u, dt, substeps, transition=True)
+
+
+def _predict(model, x, P, u, dt, substeps, *, transition):
     n = x.shape[0]
     eye = jnp.eye(n, dtype=x.dtype)
     Q = model.process_noise()
     Sigma_u = model.input_noise()
+    midpoint_noise = model.noise_discretisation == "midpoint"
     h = dt / substeps
 
     def f(state):
         return model.dynamics(state, u)
 
-    def one(carry, _):
-        x, P = carry
+    def substep(x, P):
         if Sigma_u is None:
             k1, A = value_and_jacobian(model.dynamics, 0, x, u)
         else:
@@ -286,20 +325,41 @@ def predict(
         G = L @ Q @ L.T
         Ah = A * h
         Phi = eye + Ah + 0.5 * Ah @ Ah
-        AG = A @ G
-        Qd = G * h + 0.5 * h * h * (AG + AG.T)
+        if midpoint_noise:
+            # h Phi(h/2) G Phi(h/2)^T: the same to O(h^2), positive semi-definite always.
+            half = eye + 0.5 * Ah
+            Qd = h * (half @ G @ half.T)
+        else:
+            AG = A @ G
+            Qd = G * h + 0.5 * h * h * (AG + AG.T)
         if Sigma_u is not None:
             # The held input's noise is one draw per sample: over the substeps the terms
             # add up to B Sigma_u B^T dt^2.
             Qd = Qd + (h * dt) * (B @ Sigma_u @ B.T)
         P = symmetrize(Phi @ P @ Phi.T + Qd)
-        return (_rk4(f, x, h, k1), P), None
+        return _rk4(f, x, h, k1), P, Phi
+
+    def one(carry, _):
+        x, P, _ = substep(*carry)
+        return (x, P), None
+
+    if not transition:
+        if substeps == 1:
+            (x, P), _ = one((x, P), None)
+        else:
+            (x, P), _ = jax.lax.scan(one, (x, P), None, length=substeps)
+        return x, P
+
+    def with_transition(carry, _):
+        x, P, Phi_total = carry
+        x, P, Phi = substep(x, P)
+        return (x, P, Phi @ Phi_total), None
 
     if substeps == 1:
-        (x, P), _ = one((x, P), None)
+        (x, P, Phi), _ = with_transition((x, P, eye), None)
     else:
-        (x, P), _ = jax.lax.scan(one, (x, P), None, length=substeps)
-    return x, P
+        (x, P, Phi), _ = jax.lax.scan(with_transition, (x, P, eye), None, length=substeps)
+    return x, P, Phi
 
 
 def split_weights(splits: int, ratio: float) -> np.ndarray:
@@ -427,6 +487,7 @@ def _check_run_inputs(model, x0, P0, ts, us, zs) -> None:
         )
     if len(shapes["us"]) != 2 or shapes["us"][0] != T:
         raise ValueError(f"inputs must have shape ({T}, p) like ts, got {shapes['us']}.")
+    _check_noise_shapes(model, x0, us)
     if is_concrete(ts):
         t = np.asarray(ts, float)
         check_finite("ts", t)
@@ -436,6 +497,26 @@ def _check_run_inputs(model, x0, P0, ts, us, zs) -> None:
     check_covariance("P0", P0)
     check_covariance("Q (process noise)", model.process_noise(), definite=False)
     check_covariance("R (measurement noise)", model.measurement_noise())
+
+
+def _check_noise_shapes(model, x0, us) -> None:
+    """The input width and the Q, R (and input-noise) sizes against the design model, named,
+    before anything is traced (JAX would clamp or broadcast, or fail deep inside)."""
+    n, m, p = len(model.state_names), len(model.measurement_names), len(model.input_names)
+    name = type(model).__name__
+    if p and np.shape(us)[1] != p:
+        raise ValueError(f"inputs must have shape (T, {p}) = (len(ts), {list(model.input_names)})"
+                         f" for {name}, got {np.shape(us)}.")  # fmt: skip
+    u0 = jax.ShapeDtypeStruct(np.shape(us)[1:], jnp.float64)
+    x = jax.ShapeDtypeStruct((n,), jnp.float64)
+    q = jax.eval_shape(model.noise_input, x, u0).shape[-1]
+    expected = {"Q (process noise)": (model.process_noise(), (q, q)),
+                "R (measurement noise)": (model.measurement_noise(), (m, m))}  # fmt: skip
+    if model.input_noise() is not None:
+        expected["the input noise"] = (model.input_noise(), (np.shape(us)[1],) * 2)
+    for label, (value, shape) in expected.items():
+        if np.shape(value) != shape:
+            raise ValueError(f"{name}'s {label} must have shape {shape}, got {np.shape(value)}.")
 
 
 class FilterState(NamedTuple):

@@ -4,6 +4,7 @@ of a new one)."""
 
 import contextlib
 import os
+import shutil
 import tempfile
 
 
@@ -16,14 +17,28 @@ def ensure_writable_dir(path: str) -> str:
     try:
         os.makedirs(path, exist_ok=True)
     except OSError as err:
-        raise ValueError(f"cannot create output directory {path!r}: {err.strerror}.") from err
+        raise ValueError(
+            f"cannot create output directory {path!r}: {err.strerror}; choose another --out."
+        ) from err
     if not os.access(path, os.W_OK):
-        raise ValueError(f"output directory {path!r} is not writable.")
+        raise ValueError(
+            f"output directory {path!r} is not writable; choose another --out (or change its "
+            "permissions)."
+        )
     return path
 
 
 def ensure_writable_file(path: str) -> str:
-    """Check that file `path` can be created (its directory exists or is made); return it."""
+    """Check that file `path` can be created (its directory exists or is made); return it.
+
+    Raises:
+        ValueError: `path` is a directory, or its directory cannot be made or written.
+    """
+    if os.path.isdir(path):
+        raise ValueError(
+            f"output file {path!r} is a directory; name a file, e.g. "
+            f"{os.path.join(path, 'out.csv')!r}."
+        )
     parent = os.path.dirname(os.path.abspath(path))
     ensure_writable_dir(parent)
     return path
@@ -70,3 +85,45 @@ def atomic_open(path: str, mode: str = "w", **kwargs):
         with contextlib.suppress(OSError):
             os.remove(tmp)
         raise
+
+
+@contextlib.contextmanager
+def staged_dir(path: str):
+    """Stage a command's output files in a temporary folder next to `path`, then move them in.
+
+    The block writes its files into the yielded folder (a hidden sibling of `path` on the
+    same file system). If the block succeeds, each file is moved into `path` with
+    `os.replace` (the folder is created if needed; other files in it are left alone) and
+    the temporary folder is removed. If it raises (or is interrupted), the temporary
+    folder is removed and `path` is left exactly as it was: no mix of old and new files
+    after a failure while writing. The moves themselves take microseconds per file; only a
+    kill during them can leave some files new and some old (each file is still whole).
+
+    Args:
+        path: the output folder.
+
+    Yields:
+        The temporary folder to write into.
+
+    Example:
+        >>> import os, tempfile
+        >>> out = os.path.join(tempfile.mkdtemp(), "results")
+        >>> with staged_dir(out) as stage:
+        ...     _ = open(os.path.join(stage, "a.txt"), "w").write("a")
+        >>> sorted(os.listdir(out))
+        ['a.txt']
+    """
+    path = os.path.abspath(path)
+    parent = os.path.dirname(path)
+    ensure_writable_dir(parent)
+    stage = tempfile.mkdtemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=parent)
+    try:
+        yield stage
+        ensure_writable_dir(path)
+        for root, _, files in os.walk(stage):
+            target = os.path.join(path, os.path.relpath(root, stage))
+            os.makedirs(target, exist_ok=True)
+            for name in files:
+                os.replace(os.path.join(root, name), os.path.join(target, name))
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)

@@ -26,7 +26,8 @@ def header_index(header: Sequence[str], needed: Sequence[str], source: str) -> d
     Raises:
         ValueError: a needed column that is missing or appears twice.
     """
-    names = [str(h).strip() for h in header]
+    # A byte-order mark (Excel's "CSV UTF-8") is not part of the first name.
+    names = [str(h).strip().lstrip("\ufeff").strip() for h in header]
     seen = set()
     for n in names:
         if n in needed and n in seen:
@@ -82,7 +83,8 @@ def csv_blocks(
             row with fewer cells than the header, or a cell that is not a number.
     """
     try:
-        handle = open(path, newline="")
+        # utf-8-sig: a leading byte-order mark is dropped (and plain UTF-8 read as usual).
+        handle = open(path, newline="", encoding="utf-8-sig")
     except FileNotFoundError:
         raise ValueError(f"log file {path!r} does not exist.") from None
     except OSError as err:

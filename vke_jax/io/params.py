@@ -66,6 +66,10 @@ def _read(path: str) -> dict:
         raise ValueError(f"parameter file {path!r} does not exist.") from None
     except json.JSONDecodeError as err:
         raise ValueError(f"parameter file {path!r} is not valid JSON: {err}.") from None
+    except (OSError, UnicodeDecodeError) as err:
+        reason = "it is a directory" if isinstance(err, IsADirectoryError) else str(err)
+        raise ValueError(f"cannot read parameter file {path!r}: {reason}; pass the params.json "
+                         "that `vke tune` wrote.") from None  # fmt: skip
     if not isinstance(data, dict):
         raise ValueError(f"parameter file {path!r} must hold a JSON object.")
     return data
@@ -79,6 +83,12 @@ def _with_numbers(model, data: dict):
     R = as_covariance(np.asarray(data["R"], float), m, "R")
     model = eqx.tree_at(lambda mo: (mo.Q, mo.R), model, (Q, R))
     if hasattr(model, "tire"):
+        if not isinstance(data["tire"], dict):
+            raise ValueError(f"'tire' must be an object {{{', '.join(TIRE_KEYS)}}}, got "
+                             f"{data['tire']!r}.")  # fmt: skip
+        unknown = [k for k in data["tire"] if k not in TIRE_KEYS]
+        if unknown:
+            raise ValueError(f"unknown 'tire' key(s) {unknown}; use {', '.join(TIRE_KEYS)}.")
         values = {k: float(v) for k, v in data["tire"].items()}
         model = eqx.tree_at(lambda mo: mo.tire, model, dataclasses.replace(model.tire, **values))
     if hasattr(model, "wheel_speed_noise") and "wheel_speed_noise" in data:

@@ -1,12 +1,13 @@
 """Figures of a Monte-Carlo batch (`MonteCarloResult`): error envelopes, ANEES/ANIS with
-their chi-square bounds, RMSE histograms. Each function returns a matplotlib Figure."""
+their chi-square bounds, RMSE histograms, 3-sigma coverage per quantity. Each function
+returns a matplotlib Figure."""
 
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
 from .._constants import ESTIMATE_NAMES, UNITS
-from ..evaluation.consistency import chi2_bounds
+from ..evaluation.consistency import COVERAGE_NAMES, chi2_bounds
 
 # The quantities the envelopes and histograms show.
 QUANTITIES = ("vx", "vy", "r")
@@ -95,10 +96,51 @@ def rmse_histogram_figure(result) -> Figure:
     return fig
 
 
+def coverage_figure(result, summary: dict | None = None) -> Figure:
+    """3-sigma coverage per quantity and estimator (bars), beside the 99.7% of a consistent
+    filter; each bar is labelled with its mean (error / std)^2.
+
+    Quantities without a std (NaN everywhere, e.g. unobservable) have no bar; an estimator
+    whose runs all diverged is named in the title.
+
+    Args:
+        result: a `MonteCarloResult`. summary: its `summary()` (computed when None).
+    """
+    summary = result.summary() if summary is None else summary
+    names = COVERAGE_NAMES
+    tables = {n: summary[n].get("consistency") for n in result.names}
+    shown = [n for n, table in tables.items() if table]
+    fig, ax = plt.subplots(figsize=(max(7.0, 1.1 * len(names) + 3), 4))
+    width = 0.8 / max(1, len(shown))
+    for k, name in enumerate(shown):
+        table = tables[name]
+        xs = [i for i, q in enumerate(names) if q in table]
+        cover = [100 * table[names[i]]["cover3"] for i in xs]
+        bars = ax.bar(np.asarray(xs) + (k - (len(shown) - 1) / 2) * width, cover, width=width,
+                      label=name)  # fmt: skip
+        ax.bar_label(bars, labels=[f"{table[names[i]]['msz']:.2g}" for i in xs],
+                     fontsize="x-small", rotation=90, padding=2)  # fmt: skip
+    ax.axhline(99.73, color="k", ls="--", lw=0.8, label="99.7% (consistent)")
+    ax.set_xticks(range(len(names)), names)
+    ax.set_xlim(-0.6, len(names) - 0.4)
+    ax.set_ylim(0, 115)
+    ax.set_ylabel("samples with |error| <= 3 std [%]")
+    notes = [f"all runs diverged: {', '.join(n for n, t in tables.items() if t is None)}",
+             f"no std: {', '.join(n for n, t in tables.items() if t == {})}"]  # fmt: skip
+    notes = [note for note in notes if not note.endswith(": ")]
+    ax.set_title(f"3-sigma coverage over the window, {result.runs} runs (bar labels: mean z²)"
+                 + "".join(f"\n{note}" for note in notes), fontsize="medium")  # fmt: skip
+    ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    return fig
+
+
 def montecarlo_figures(result) -> dict[str, Figure]:
-    """{file name: Figure}: "envelopes.png", "consistency.png", "rmse_hist.png"."""
+    """{file name: Figure}: "envelopes.png", "consistency.png", "rmse_hist.png",
+    "coverage.png"."""
     return {
         "envelopes.png": envelope_figure(result),
         "consistency.png": consistency_figure(result),
         "rmse_hist.png": rmse_histogram_figure(result),
+        "coverage.png": coverage_figure(result),
     }

@@ -4,6 +4,8 @@ State x = [vx, vy, r, omega_f, omega_r, z_s, theta, z_s_dot, theta_dot] in
 [m/s, m/s, rad/s, rad/s, rad/s, m, rad, m/s, rad/s].
 """
 
+import contextlib
+
 import diffrax
 import equinox as eqx
 import jax
@@ -11,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import check_finite, check_increasing, is_concrete
-from .._solver_stats import save_at, solve_statistics
+from .._solver_stats import failure_message, no_host_callbacks, save_at, solve_statistics
 from .._types import Array, ArrayLike, Bool, Float, Int, RealLike, ScalarLike
 from .body import (
     heave_pitch_accelerations,
@@ -21,14 +23,15 @@ from .body import (
     wheel_accelerations,
 )
 from .maneuvers import AbstractManeuver
-from .params import BurckhardtParams, VehicleParams
-from .tire import tire_forces
+from .params import VehicleParams
+from .tire import TireParams, tire_forces
 
 STATE_NAMES = ("vx", "vy", "r", "omega_f", "omega_r", "z_s", "theta", "z_s_dot", "theta_dot")
 FORCE_NAMES = ("Fxf", "Fyf", "Fxr", "Fyr")
 # Below this longitudinal speed the slips (divided by the contact speed) are ill-conditioned
 # and the thesis' model is not meant to be used: the car is essentially stopped.
 MIN_SPEED = 1.0
+SPEED_MESSAGE = f"vx0 must be >= MIN_SPEED = {MIN_SPEED} m/s."
 
 
 def initial_state(
@@ -61,7 +64,7 @@ def plant_dynamics(
     Tb: ScalarLike,
     lam: ScalarLike,
     vehicle: VehicleParams,
-    tire: BurckhardtParams,
+    tire: TireParams,
 ) -> tuple[Float[Array, " 9"], PlantOutputs]:
     """The plant's vector field x_dot = f(x, u1) and its outputs, eqs (1)-(26).
 
@@ -102,7 +105,9 @@ class SolverStats(eqx.Module):
     Attributes:
         num_steps: steps attempted. num_accepted, num_rejected: accepted / rejected steps.
         min_step, mean_step: smallest and mean accepted step [s] (NaN when not recorded).
-        success: whether the solve reached the final time.
+        success: whether the solve reached the final time (with `throw=False`, also False
+            for an initial speed below `MIN_SPEED`, which is then not raised).
+        result: diffrax's result code (0 = success; `failure_message` says what it means).
     """
 
     num_steps: Int[Array, ""]
@@ -111,6 +116,7 @@ class SolverStats(eqx.Module):
     min_step: Float[Array, ""]
     mean_step: Float[Array, ""]
     success: Bool[Array, ""]
+    result: Int[Array, ""]
 
 
 class Trajectory(eqx.Module):
@@ -194,7 +200,7 @@ def _check_x0(x0) -> None:
 
 def simulate(
     vehicle: VehicleParams,
-    tire: BurckhardtParams,
+    tire: TireParams,
     maneuver: AbstractManeuver,
     x0: Float[ArrayLike, " 9"] | None = None,
     *,
@@ -217,7 +223,8 @@ def simulate(
 
     Args:
         vehicle: vehicle parameters.
-        tire: Burckhardt tire parameters.
+        tire: the tire law: `BurckhardtParams` or `MagicFormulaParams`, or a (front, rear)
+            pair of them (`tire_forces`).
         maneuver: the inputs and road friction over time.
         x0: (9,) initial state; default `initial_state(25.0)`, the thesis' eq (36).
         rate: sensor sample rate [Hz] (ignored when `ts` is given).
@@ -228,8 +235,14 @@ def simulate(
         max_steps: the solver's step budget.
         record_steps: record the accepted step times to report min/mean step sizes (costs
             `max_steps` floats of memory per run).
-        throw: raise when the solve fails (diffrax's message says why). With False the
-            failure is reported in `stats.success` and the states after it are NaN/inf.
+        throw: raise when the solve fails (diffrax's message says why). Called outside a
+            trace, the check runs on the host after the solve (a `RuntimeError`), so the
+            compiled solve holds no host callback and the persistent compilation cache can
+            keep it; under a caller's `jit`/`vmap` it is diffrax's own `throw`. With False
+            nothing raises and no host callback is compiled: a failure (or a traced initial
+            speed below `MIN_SPEED`) is reported in `stats.success` / `stats.result`, the
+            states after it are NaN/inf, and traced sample times that diffrax refuses give
+            NaN states; compiled pipelines use this and check the flags on the host.
 
     Returns:
         A `Trajectory`.
@@ -247,7 +260,12 @@ def simulate(
     # Tolerances may be traced (e.g. swept under one `jit`); then only concrete ones are checked.
     if is_concrete((rtol, atol)) and not (float(rtol) > 0 and float(atol) > 0):
         raise ValueError(f"rtol and atol must be > 0, got rtol={rtol}, atol={atol}.")
-    x0 = eqx.error_if(x0, x0[0] < MIN_SPEED, f"vx0 must be >= MIN_SPEED = {MIN_SPEED} m/s.")
+    # Outside a trace the inputs are checked above and the solve's outcome below, on the
+    # host: a host callback (error_if, diffrax's throw) would keep the program out of the
+    # persistent compilation cache.
+    eager = is_concrete((vehicle, tire, maneuver, x0, ts, rtol, atol))
+    if throw and not eager:
+        x0 = eqx.error_if(x0, x0[0] < MIN_SPEED, SPEED_MESSAGE)
 
     solver = diffrax.Tsit5() if solver is None else solver
     jumps = jnp.asarray(maneuver.jump_times(), float)
@@ -256,19 +274,23 @@ def simulate(
         diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=jumps if jumps.size else None
     )
     args = (vehicle, tire, maneuver)
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(plant_vector_field),
-        solver,
-        t0=ts[0],
-        t1=ts[-1],
-        dt0=None,
-        y0=x0,
-        args=args,
-        saveat=save_at(ts, record_steps=record_steps),
-        stepsize_controller=controller,
-        max_steps=max_steps,
-        throw=throw,
-    )
+    raises = throw and not eager  # diffrax's own throw, under the caller's trace
+    with contextlib.nullcontext() if raises else no_host_callbacks():
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(plant_vector_field),
+            solver,
+            t0=ts[0],
+            t1=ts[-1],
+            dt0=None,
+            y0=x0,
+            args=args,
+            saveat=save_at(ts, record_steps=record_steps),
+            stepsize_controller=controller,
+            max_steps=max_steps,
+            throw=raises,
+        )
+    if throw and eager and sol.result != diffrax.RESULTS.successful:
+        raise RuntimeError(failure_message(sol.result._value))
     states = sol.ys[0]
     inputs = jax.vmap(maneuver.inputs)(ts)
     _, outputs = jax.vmap(plant_dynamics, in_axes=(0, 0, 0, 0, None, None))(
@@ -283,7 +305,8 @@ def simulate(
         num_rejected=solved.num_rejected,
         min_step=solved.min_step,
         mean_step=solved.mean_step,
-        success=solved.success,
+        success=solved.success if throw else solved.success & (x0[0] >= MIN_SPEED),
+        result=solved.result,
     )
     return Trajectory(
         ts=ts,

@@ -33,8 +33,21 @@ estimator without a design model (the kinematic) is memoryless and runs block by
 `estimate_csv` streams a CSV file: it validates the whole file first (so a bad file fails
 before any work), then reads, filters and writes one chunk at a time.
 
+`smooth=True` (`vke estimate --smooth`) writes the fixed-interval (RTS) smoother's estimates
+in the same columns instead (`filters.smoother`; the forward pass keeps the filter state
+before each chunk as a checkpoint, the backward pass re-runs and smooths one chunk at a
+time, so memory holds one chunk's covariances and the (T, columns) tables); with
+`keep_filtered=True` the filter's values follow as `<name>_filt` columns.
+
 If the filter diverges, the estimates from the first diverged row on are NaN and
-`LogEstimate.diverged_row` / `LogRun.diverged_row` say where.
+`LogEstimate.diverged_row` / `LogRun.diverged_row` say where, `diverged_time` when and
+`diverged_reason` which health check failed (`evaluation.diagnostics.divergence_reason`).
+
+Every run is also judged for model fit (`evaluation.diagnostics.FitMonitor`): the last
+column, ``fit_ok``, is 1 where the filter's innovations stay within their windowed
+chi-square bound and 0 where they do not (and on diverged rows; empty for an estimator
+without innovations), and `LogEstimate.fit` / `LogRun.fit` is the `FitReport` whose
+`message` names the worst signals, the time span and likely causes (units, signs).
 """
 
 import math
@@ -42,16 +55,20 @@ import os
 from typing import NamedTuple
 
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 
 from .._checks import check_covariance, check_increasing
 from .._constants import ESTIMATE_NAMES
 from ..estimators import AbstractEstimator, FilterEstimator, estimator_names, get_estimator
+from ..estimators.smoothed import SmoothedEstimator
+from ..evaluation.diagnostics import FitMonitor, FitReport, default_fit_margin, divergence_reason
 from ..filters.ekf import FilterOptions, init_state, model_bounds, run_steps
 from ..io.files import atomic_open
 from ..io.logs import as_columns, csv_blocks
 from ..io.tables import write_rows
 from ..vehicle.params import VehicleParams
+from ._log_smoothing import smooth_log
 
 MIN_ROWS = 10
 DEFAULT_CHUNK = 20_000
@@ -94,12 +111,52 @@ def required_columns(estimator: str | AbstractEstimator = "nd") -> tuple[str, ..
     return ("t", *_estimator(estimator).signal_names)
 
 
-def output_columns(estimator: str | AbstractEstimator = "nd") -> tuple[str, ...]:
-    """Columns of the estimate table: t, the 7 `ESTIMATE_NAMES`, their _std, and
-    lam, lam_std for an estimator that has lambda (ND)."""
+def output_columns(
+    estimator: str | AbstractEstimator = "nd", *, keep_filtered: bool = False
+) -> tuple[str, ...]:
+    """Columns of the estimate table: t, the 7 `ESTIMATE_NAMES`, their _std, lam, lam_std
+    for an estimator that has lambda (ND), and fit_ok (1/0, the model-fit verdict); with
+    `keep_filtered` (smoothing) then `<name>_filt` of each estimate and _std column."""
     est = _estimator(estimator)
-    cols = ("t", *ESTIMATE_NAMES, *(f"{n}_std" for n in ESTIMATE_NAMES))
+    cols = ("t", *_estimate_columns(est), "fit_ok")
+    return cols + (tuple(f"{c}_filt" for c in _estimate_columns(est)) if keep_filtered else ())
+
+
+def _estimate_columns(est: AbstractEstimator) -> tuple[str, ...]:
+    # The columns that smoothing replaces.
+    cols = (*ESTIMATE_NAMES, *(f"{n}_std" for n in ESTIMATE_NAMES))
     return cols + (("lam", "lam_std") if est.has_lambda else ())
+
+
+def _smoothing(est: AbstractEstimator, smooth: bool, keep_filtered: bool):
+    """(the filter estimator to run, whether to smooth): a smoothed estimator (`nd_rts`)
+    runs as its filter with `smooth`."""
+    if isinstance(est, SmoothedEstimator):
+        est, smooth = est.filter, True
+    if keep_filtered and not smooth:
+        raise ValueError("keep_filtered (--keep-filtered) needs smooth=True (--smooth).")
+    if smooth and est.model is None:
+        raise ValueError(f"the {est.name!r} estimator has no filter to smooth; use nd or ls.")
+    return est, smooth
+
+
+def _smoothed_table(est, runner, cols, table, keep_filtered) -> np.ndarray:
+    """The filter's table with the estimate columns smoothed (`_log_smoothing`), the
+    filtered ones appended with `keep_filtered`; NaN from a diverged row on, as filtered."""
+    us, zs = est.select_signals(cols)
+    (estimate, std, lam, lam_std), _ = smooth_log(
+        est, runner.x0, runner.P0, np.asarray(cols["t"], float), np.asarray(us), np.asarray(zs),
+        length=runner.length, never=_NEVER, checkpoints=[*runner.checkpoints, runner.state],
+    )  # fmt: skip
+    values = [estimate, std] + ([lam[:, None], lam_std[:, None]] if est.has_lambda else [])
+    values = np.concatenate(values, axis=1)
+    if runner.diverged_row is not None:
+        values[runner.diverged_row :] = np.nan
+    index = [output_columns(est).index(c) for c in _estimate_columns(est)]
+    filtered = table[:, index]
+    table = table.copy()
+    table[:, index] = values
+    return np.concatenate([table, filtered], axis=1) if keep_filtered else table
 
 
 def _wheel_radius(est: AbstractEstimator) -> float:
@@ -208,6 +265,11 @@ def _too_few(rows: int, source: str) -> None:
 
 def _start(est: AbstractEstimator, first, x0, P0, start):
     """The prior (x0, P0): the estimator's `log_prior` of the first row, or the given one."""
+    vx0 = start.get("vx0")
+    if vx0 is not None and not (math.isfinite(float(vx0)) and float(vx0) > 0):
+        # Named as the caller's, not blamed on the log's first row.
+        raise ValueError(f"vx0 = {vx0} m/s (the start speed you passed) must be > 0: the "
+                         "filters need a moving car; pass the speed at the first row.")  # fmt: skip
     guess_x0, guess_P0 = est.log_prior(first, **start)
     if guess_x0 is None:  # an estimator without a prior (the kinematic)
         return None, None
@@ -229,13 +291,17 @@ def _run_chunk(est, state, ts, us, zs, valid):
     state, result = run_steps(est.model, state, ts, us, zs, options=est.options, valid=valid)
     # Only the reported columns leave the program: XLA drops the rest of the result.
     run = est.as_run(result)
-    return state, run.estimate, run.std, run.lam, run.lam_std
+    # The normalised innovations and the NIS for the model-fit monitor.
+    S_diag = jnp.diagonal(result.innovation_cov, axis1=1, axis2=2)
+    nu = result.innovation / jnp.sqrt(jnp.maximum(S_diag, jnp.finfo(S_diag.dtype).tiny))
+    fit = (nu, result.nis)
+    return state, run.estimate, run.std, run.lam, run.lam_std, fit
 
 
 class _Runner:
     """Runs an estimator over consecutive blocks of a log (a filter carrying its state)."""
 
-    def __init__(self, est: AbstractEstimator, x0, P0, length: int):
+    def __init__(self, est: AbstractEstimator, x0, P0, length: int, fit_margin=None):
         if not isinstance(est, FilterEstimator) and est.model is not None:
             raise ValueError(
                 f"the {est.name!r} estimator has a design model but is not a FilterEstimator; "
@@ -246,21 +312,37 @@ class _Runner:
         self.x0, self.P0 = x0, P0
         self.length = length  # every filter chunk is padded to this many samples
         self.state = None
+        self.checkpoints = []  # the state before each chunk (for the smoother)
         self.rows = 0
         self.diverged_row = None
+        self.diverged_time = None
+        self.diverged_reason = None
+        names = () if est.model is None else tuple(est.model.measurement_names)
+        margin = default_fit_margin(est.model) if fit_margin is None else fit_margin
+        self.monitor = FitMonitor(names, wheel_radius=_wheel_radius(est), margin=margin)
         if est.model is not None:
             # What `run_filter` checks of the model, once for the whole log.
             model_bounds(est.model, est.options)
             check_covariance("Q (process noise)", est.model.process_noise(), definite=False)
             check_covariance("R (measurement noise)", est.model.measurement_noise())
 
-    def _table(self, t, estimate, std, lam, lam_std) -> np.ndarray:
+    def _table(self, t, estimate, std, lam, lam_std, fit_ok) -> np.ndarray:
         n = len(t)
         parts = [t[:, None], np.asarray(estimate)[:n], np.asarray(std)[:n]]
         if self.est.has_lambda:
             parts += [np.asarray(lam)[:n, None], np.asarray(lam_std)[:n, None]]
+        parts.append(np.asarray(fit_ok, float)[:n, None])
         # A fresh (writable) array: the diverged rows are set to NaN in place.
         return np.concatenate(parts, axis=1)
+
+    def _data(self, cols):
+        # The log's columns that the monitor's data checks read.
+        keys = ("omega_f", "omega_r", "r", "ax", "ay", "Tb")
+        return {c: cols[c] for c in keys if c in cols}
+
+    def fit(self) -> FitReport:
+        """The model-fit verdict on the rows run so far."""
+        return self.monitor.report(f"the {self.est.name} design model")
 
     def block(self, cols: dict[str, np.ndarray]) -> np.ndarray:
         """The estimate table (n, k) of the next n rows of the log (validated columns)."""
@@ -270,10 +352,13 @@ class _Runner:
         self.rows += n
         if self.est.model is None:
             run = self.est.run(t, cols, None, None)
-            return self._table(t, run.estimate, run.std, run.lam, run.lam_std)
+            self.monitor.block(t, self._data(cols), None, None)
+            not_judged = np.full(n, np.nan)  # no innovations: fit_ok empty
+            return self._table(t, run.estimate, run.std, run.lam, run.lam_std, not_judged)
         if self.diverged_row is not None:
             width = len(ESTIMATE_NAMES) * 2 + (2 if self.est.has_lambda else 0)
-            return np.column_stack([t, np.full((n, width), np.nan)])
+            self.monitor.block(t, self._data(cols), None, None)  # the data checks only
+            return np.column_stack([t, np.full((n, width), np.nan), np.zeros(n)])
         pad = self.length - n
         padded = {}
         for c in ("t", *self.est.signal_names):
@@ -287,13 +372,35 @@ class _Runner:
         valid = np.arange(self.length) < n
         if self.state is None:
             self.state = init_state(self.x0, self.P0, padded["t"][0], us[0], never=_NEVER)
-        self.state, estimate, std, lam, lam_std = _run_chunk(
+        before = self.state
+        self.checkpoints.append(before)
+        self.state, estimate, std, lam, lam_std, (nu, nis) = _run_chunk(
             self.est, self.state, padded["t"], us, zs, valid
         )
-        table = self._table(t, estimate, std, lam, lam_std)
-        if bool(self.state.diverged):
+        diverged = bool(self.state.diverged)
+        # The innovations after a divergence (against a held estimate) say nothing of the
+        # log: the monitor judges the rows before it, and only the data of the rest.
+        i = int(self.state.diverged_index) - start if diverged else n
+        data = self._data(cols)
+        present = np.isfinite(np.asarray(zs)[:i])
+        fit_ok = self.monitor.block(t[:i], {c: v[:i] for c, v in data.items()},
+                                    np.asarray(nu)[:i], present, np.asarray(nis)[:i])  # fmt: skip
+        if i < n:
+            self.monitor.block(t[i:], {c: v[i:] for c, v in data.items()}, None, None)
+        fit_ok = np.concatenate([fit_ok, np.zeros(n - i, bool)])
+        table = self._table(t, estimate, std, lam, lam_std, fit_ok)
+        if diverged:
             self.diverged_row = int(self.state.diverged_index)
-            table[self.diverged_row - start :, 1:] = np.nan
+            table[i:, 1:-1] = np.nan
+            table[i:, -1] = 0.0
+            self.diverged_time = float(t[i])
+            # The state just before the diverged sample (the same compiled program, the
+            # later samples marked invalid), then that sample's step checked part by part.
+            last_good, *_ = _run_chunk(self.est, before, padded["t"], us, zs,
+                                       np.arange(self.length) < i)  # fmt: skip
+            self.diverged_reason = divergence_reason(
+                self.est.model, last_good, t[i], us[i], zs[i], options=self.est.options
+            )
         return table
 
 
@@ -306,6 +413,9 @@ class LogEstimate(eqx.Module):
         estimator: the estimator's name ("nd", "ls", "kinematic", ...).
         x0, P0: the prior used, (n,) and (n, n) (None without a model).
         diverged_row: index of the first diverged row (estimates NaN from there), or None.
+        diverged_time: the time t [s] of that row, or None.
+        diverged_reason: which health check failed there and the likely trigger, or None.
+        fit: the model-fit verdict (`evaluation.diagnostics.FitReport`), or None.
     """
 
     columns: tuple
@@ -314,6 +424,9 @@ class LogEstimate(eqx.Module):
     x0: np.ndarray | None
     P0: np.ndarray | None
     diverged_row: int | None
+    diverged_time: float | None = None
+    diverged_reason: str | None = None
+    fit: FitReport | None = None
 
     def column(self, name: str) -> np.ndarray:
         """One column of the table by name, (T,)."""
@@ -339,6 +452,8 @@ class LogRun(NamedTuple):
         diverged_row: index of the first diverged row (its cells empty from there), or None.
         x0, P0: the prior used, (n,) and (n, n) (None without a model).
         kept: (K, len(columns)) every `keep_every`-th row of the table (for a plot).
+        diverged_time, diverged_reason: when and why it diverged (None if it did not).
+        fit: the model-fit verdict (`evaluation.diagnostics.FitReport`).
     """
 
     rows: int
@@ -347,6 +462,9 @@ class LogRun(NamedTuple):
     x0: np.ndarray | None
     P0: np.ndarray | None
     kept: np.ndarray
+    diverged_time: float | None = None
+    diverged_reason: str | None = None
+    fit: FitReport | None = None
 
 
 def estimate(
@@ -360,6 +478,9 @@ def estimate(
     P0=None,
     chunk_size: int | None = None,
     check_units: bool = True,
+    fit_margin: float | None = None,
+    smooth: bool = False,
+    keep_filtered: bool = False,
     **start,
 ) -> LogEstimate:
     """Run an estimator on a log held in memory.
@@ -375,6 +496,13 @@ def estimate(
         chunk_size: run in chunks of this many rows carrying the filter state (None: one
             run); the numbers equal the unchunked run.
         check_units: reject values that look like degrees, rpm or deg/s.
+        fit_margin: how far over its chi-square bound a window of innovations may go
+            before the model-fit check marks it (default
+            `evaluation.diagnostics.default_fit_margin` of the model).
+        smooth: write the fixed-interval (RTS) smoothed estimates in the same columns,
+            their _std from the smoothed covariance (`filters.smoother`; a smoothed
+            estimator such as "nd_rts" smooths anyway). fit_ok stays the filter's verdict.
+        keep_filtered: with `smooth`, add the filter's values as `<name>_filt` columns.
         **start: keywords of the estimator's `log_prior` (vx0, vy0, r0, lam0, var_vx, ...).
 
     Returns:
@@ -390,6 +518,8 @@ def estimate(
         >>> est.column("vx")  # doctest: +SKIP
     """
     est = _estimator(estimator, filter, model, options)
+    name = est.name
+    est, smooth = _smoothing(est, smooth, keep_filtered)
     if chunk_size is not None and chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
     needed = required_columns(est)
@@ -402,10 +532,15 @@ def estimate(
     x0, P0 = _start(est, first, x0, P0, start)
     T = len(cols["t"])
     step = T if chunk_size is None else min(chunk_size, T)
-    runner = _Runner(est, x0, P0, step)
+    runner = _Runner(est, x0, P0, step, fit_margin)
     parts = [runner.block({c: v[i : i + step] for c, v in cols.items()}) for i in range(0, T, step)]
-    return LogEstimate(output_columns(est), np.concatenate(parts), est.name, x0, P0,
-                       runner.diverged_row)  # fmt: skip
+    table = np.concatenate(parts)
+    if smooth:
+        table = _smoothed_table(est, runner, cols, table, keep_filtered)
+    columns = output_columns(est, keep_filtered=keep_filtered)
+    return LogEstimate(columns, table, name, x0, P0,
+                       runner.diverged_row, runner.diverged_time, runner.diverged_reason,
+                       runner.fit())  # fmt: skip
 
 
 def estimate_csv(
@@ -421,6 +556,9 @@ def estimate_csv(
     chunk_size: int = DEFAULT_CHUNK,
     check_units: bool = True,
     keep_every: int | None = None,
+    fit_margin: float | None = None,
+    smooth: bool = False,
+    keep_filtered: bool = False,
     **start,
 ) -> LogRun:
     """Stream a CSV log through an estimator and write the estimates as CSV.
@@ -432,15 +570,20 @@ def estimate_csv(
     Args:
         path: the log CSV. out: the estimates CSV to write.
         keep_every: also return every k-th output row (for a plot); default: about 20000 rows.
-        Others: as `estimate` (`chunk_size` >= 1 rows, default `DEFAULT_CHUNK`).
+        Others: as `estimate` (`chunk_size` >= 1 rows, default `DEFAULT_CHUNK`). With
+            `smooth` the validated log and the estimates are held in memory (the backward
+            pass needs the whole record; (T, columns) numbers, never T covariances) and
+            written at the end.
 
     Returns:
-        A `LogRun` (rows, columns, diverged_row, x0, P0, kept).
+        A `LogRun` (rows, columns, diverged_row, x0, P0, kept, diverged_time,
+        diverged_reason, fit).
 
     Raises:
         ValueError: as `estimate`, naming the line of the file.
     """
     est = _estimator(estimator, filter, model, options)
+    est, smooth = _smoothing(est, smooth, keep_filtered)
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
     needed = required_columns(est)
@@ -460,19 +603,33 @@ def estimate_csv(
     x0, P0 = _start(est, first, x0, P0, start)
     keep_every = max(1, rows // 20_000) if keep_every is None else int(keep_every)
     validator = _Validator(est.input_names, Rw=Rw, check_units=False, where=where)
-    runner = _Runner(est, x0, P0, min(chunk_size, rows))
-    columns = output_columns(est)
+    runner = _Runner(est, x0, P0, min(chunk_size, rows), fit_margin)
+    columns = output_columns(est, keep_filtered=keep_filtered)
     kept = []
+    held = []  # with smooth: (validated block, filtered table) until the backward pass
     # Atomic: a failure mid-log leaves no truncated CSV (nor overwrites a good one).
     with atomic_open(out, newline="") as handle:
         write_rows(handle, [columns])
         for block in csv_blocks(path, needed, chunk_size):
             start_row = runner.rows
-            table = runner.block(validator.block(block))
+            cols = validator.block(block)
+            table = runner.block(cols)
+            if smooth:
+                held.append(({c: cols[c] for c in ("t", *est.signal_names)}, table))
+                continue
             write_rows(handle, table.tolist())
             offset = (-start_row) % keep_every
             kept.append(table[offset::keep_every])
-    return LogRun(rows, columns, runner.diverged_row, x0, P0, np.concatenate(kept))
+        if smooth:
+            cols = {c: np.concatenate([b[c] for b, _ in held]) for c in held[0][0]}
+            table = _smoothed_table(est, runner, cols, np.concatenate([t for _, t in held]),
+                                    keep_filtered)  # fmt: skip
+            del held
+            for i in range(0, rows, chunk_size):
+                write_rows(handle, table[i : i + chunk_size].tolist())
+            kept.append(table[::keep_every])
+    return LogRun(rows, columns, runner.diverged_row, x0, P0, np.concatenate(kept),
+                  runner.diverged_time, runner.diverged_reason, runner.fit())  # fmt: skip
 
 
 def default_output_path(log_path: str) -> str:

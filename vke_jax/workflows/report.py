@@ -5,7 +5,14 @@ Library code on top of `reproduction`: `summary_dict` builds the summary.json co
 """
 
 from .._constants import ESTIMATE_NAMES, UNITS, WINDOW
-from .reproduction import THESIS_TABLE3, Reproduction, step_statistics, summarize
+from ..evaluation.consistency import COVERAGE_NAMES
+from .reproduction import (
+    THESIS_TABLE3,
+    Reproduction,
+    consistency_summary,
+    step_statistics,
+    summarize,
+)
 
 
 def summary_dict(
@@ -14,7 +21,9 @@ def summary_dict(
     """The summary.json contract of a reproduction.
 
     Keys: "mode", "window", "rate_hz", "seeds", "results" (`summarize` over `WINDOW`),
-    "results_full" (over the whole run); in continuous mode also
+    "results_full" (over the whole run), "consistency" (`consistency_summary` over
+    `WINDOW`: 3-sigma coverage and mean z^2 per estimator, offset and quantity); in
+    continuous mode also
     "results_continuous_discrete" (`discrete_rows`), "solver", "step_statistics" and
     "thesis_table3".
 
@@ -30,6 +39,7 @@ def summary_dict(
         "seeds": seeds,
         "results": summarize(rep, WINDOW),
         "results_full": summarize(rep, (0.0, float(rep.traj.ts[-1]))),
+        "consistency": consistency_summary(rep, WINDOW),
     }
     if rep.mode == "continuous":
         summary["results_continuous_discrete"] = discrete_rows
@@ -62,6 +72,30 @@ def results_table(rows, title) -> list[str]:
             if row["rmse"].get(n) is not None else "-"
             for n in names
         ]  # fmt: skip
+        lines.append(f"| {row['estimator']} | {row['e']:g} | " + " | ".join(cells)
+                     + f" | {row['diverged']}/{row['runs']} |")  # fmt: skip
+    return lines + [""]
+
+
+def consistency_table(rows) -> list[str]:
+    """A markdown table of 3-sigma coverage and mean z^2 per estimator and offset.
+
+    Args:
+        rows: `consistency_summary` rows.
+
+    Returns:
+        The table's lines; a cell is "coverage % / mean z^2", "-" where the estimator
+        reports no std of the quantity.
+    """
+    lines = ["| estimator | e | " + " | ".join(COVERAGE_NAMES) + " | diverged |",
+             "|---|---|" + "---|" * (len(COVERAGE_NAMES) + 1)]  # fmt: skip
+    for row in rows:
+        if row.get("note"):
+            cells = [row["note"]] + [""] * (len(COVERAGE_NAMES) - 1)
+        else:
+            q = row["quantities"]
+            cells = [f"{100 * q[n]['cover3']:.1f}% / {q[n]['msz']:.3g}" if n in q else "-"
+                     for n in COVERAGE_NAMES]  # fmt: skip
         lines.append(f"| {row['estimator']} | {row['e']:g} | " + " | ".join(cells)
                      + f" | {row['diverged']}/{row['runs']} |")  # fmt: skip
     return lines + [""]
@@ -209,6 +243,15 @@ def summary_markdown(summary, estimators, elapsed_s) -> str:
         "",
         *results_table(rows, "Window [0.5, 3] s"),
         *results_table(summary["results_full"], "Whole run [0, 3] s"),
+        "## Consistency of the reported standard deviations",
+        "",
+        f"Over t in [{summary['window'][0]}, {summary['window'][1]}] s and every seed that "
+        "did not diverge (diverged seeds are left out): the share of samples with |error| <= "
+        "3 std (99.7% for a consistent filter) / the mean of (error / std)^2 (1 for a "
+        "consistent filter). A quantity without a std (not reported, or unobservable: NaN "
+        "std) is \"-\".",
+        "",
+        *consistency_table(summary["consistency"]),
         "## The thesis' claims (MODEL.md section 8)",
         "",
         *claims(rows),
@@ -223,7 +266,8 @@ def summary_markdown(summary, estimators, elapsed_s) -> str:
         *(continuous_section(summary, filters) if summary["mode"] == "continuous" else []),
         "The LS filter with the thesis' Q0 keeps its vx, vy offsets (no LS measurement "
         "depends on them) and its lateral forces drift apart after the inputs are released at "
-        "1.8 s; that is the thesis' setting, reported as it is (`vke tune` addresses it).",
+        "1.8 s; that is the thesis' setting, reported as it is (`vke tune` addresses it; "
+        "`ls_tuned` has force covariances that cover its errors).",
         "",
     ]  # fmt: skip
     return "\n".join(lines)

@@ -20,12 +20,14 @@ import numpy as np
 from .._constants import ESTIMATE_NAMES, WINDOW
 from .._types import Array, Float
 from ..estimators import AbstractEstimator, get_estimators, truth_of
+from ..evaluation import consistency
 from ..evaluation.metrics import rmse, stats_over_runs, window_mask
 from ..filters.continuous import ContinuousOptions, ContinuousStats, solve_failures, summarize_stats
 from ..vehicle.maneuvers import ThesisManeuver
 from ..vehicle.params import BurckhardtParams, VehicleParams
 from ..vehicle.plant import Trajectory, simulate
 from ..vehicle.sensors import sample_sensors
+from ..vehicle.tire import TireParams
 from .montecarlo.batch import check_offsets_seeds, check_speeds
 
 # The estimators of the thesis' comparison, in the order of its tables (registry names).
@@ -48,6 +50,7 @@ class EstimatorRuns(NamedTuple):
         estimate, std: (E, S, T, 7) [vx, vy, r, Fxf, Fyf, Fxr, Fyr] and their std.
         lam: (E, S, T) lambda estimates (NaN where none). diverged: (E, S) flags.
         solve_stats: continuous mode: `ContinuousStats` with (E, S) leaves; else None.
+        lam_std: (E, S, T) lambda's standard deviation (NaN where none).
     """
 
     estimate: Float[Array, "E S T 7"]
@@ -55,6 +58,7 @@ class EstimatorRuns(NamedTuple):
     lam: Float[Array, "E S T"]
     diverged: Array
     solve_stats: ContinuousStats | None
+    lam_std: Float[Array, "E S T"] | None = None
 
 
 class Reproduction(eqx.Module):
@@ -111,7 +115,7 @@ def _estimate_all(traj, e, key, estimators, continuous):
     for est in estimators:
         run = est.run_record(traj, z, e, continuous=continuous)
         out[est.name] = EstimatorRuns(run.estimate, run.std, run.lam, run.diverged,
-                                      run.solve_stats)  # fmt: skip
+                                      run.solve_stats, run.lam_std)  # fmt: skip
     return out
 
 
@@ -136,6 +140,7 @@ def reproduce(
     mode: str = "continuous-discrete",
     continuous: ContinuousOptions | None = None,
     progress: Callable[[str], None] | None = None,
+    tire: TireParams | None = None,
 ) -> Reproduction:
     """Run the thesis manoeuvre and the estimators for every offset and `seeds` seeds.
 
@@ -153,6 +158,9 @@ def reproduce(
         continuous: the continuous mode's solver settings (default `ContinuousOptions()`:
             Dopri5 at the thesis' 8e-4, information form).
         progress: called with a line of text at each stage.
+        tire: the plant's tire law (default: the thesis' Burckhardt tire), e.g. a
+            `MagicFormulaParams`; the estimators' design models keep their own (give them
+            the same with `eqx.tree_at(lambda m: m.tire, ...)`).
 
     Returns:
         A `Reproduction`.
@@ -177,7 +185,8 @@ def reproduce(
         raise ValueError("continuous options were given but mode is 'continuous-discrete'.")
     say = progress or (lambda _: None)
     say(f"simulating the thesis manoeuvre ({duration} s at {rate} Hz)")
-    traj = simulate(VehicleParams(), BurckhardtParams(), ThesisManeuver(), rate=rate,
+    tire = BurckhardtParams() if tire is None else tire
+    traj = simulate(VehicleParams(), tire, ThesisManeuver(), rate=rate,
                     duration=duration)  # fmt: skip
     e = jnp.asarray(offsets, float)
     keys = jax.vmap(jax.random.key)(jnp.arange(seeds))
@@ -213,6 +222,56 @@ def summarize(rep: Reproduction, window: tuple[float, float] = WINDOW) -> list[d
                 entry["rmse"][q] = stats["mean"]
                 entry["rmse_std"][q] = stats["std"]
             rows.append(entry)
+    return rows
+
+
+@jax.jit
+def _coverage_sums_runs(estimate, std, truth, mask):
+    """`coverage_sums` of every offset and seed: (E, S, T, k) inputs -> (E, S, k) each."""
+    one = lambda x, s: consistency.coverage_sums(x - truth, s, mask)  # noqa: E731
+    return jax.vmap(jax.vmap(one))(estimate, std)
+
+
+def consistency_summary(rep: Reproduction, window: tuple[float, float] = WINDOW) -> list[dict]:
+    """Per estimator and offset: 3-sigma coverage and mean z^2 of each reported quantity.
+
+    Over the samples of `window` and every seed that did not diverge (diverged seeds are
+    left out: their errors say nothing about the covariance); `consistency.coverage_table`
+    pools them. The quantities are the estimator's `reported` ones and "lam" where it has
+    lambda; one whose std is NaN everywhere (e.g. an unobservable state) is absent.
+
+    Returns:
+        A list of {"estimator", "e", "quantities": {q: {"cover3", "msz"}}, "diverged": k,
+        "runs": S} dicts; "quantities" is empty for an estimator without a covariance or
+        an offset where all S seeds diverged (then also "note": "all S runs diverged").
+
+    Raises:
+        ValueError: the window holds no sample of the run.
+    """
+    mask = jnp.asarray(consistency.check_window_samples(np.asarray(rep.traj.ts), window))
+    truth = jnp.concatenate([truth_of(rep.traj), rep.traj.lam[:, None]], axis=-1)
+    rows = []
+    for est in rep.estimators:
+        runs = rep.runs[est.name]
+        lam_std = jnp.full_like(runs.lam, jnp.nan) if runs.lam_std is None else runs.lam_std
+        estimate = jnp.concatenate([runs.estimate, runs.lam[..., None]], axis=-1)
+        std = jnp.concatenate([runs.std, lam_std[..., None]], axis=-1)
+        sums = _coverage_sums_runs(estimate, std, truth, mask)
+        covered, z2, counted = (np.asarray(a) for a in sums)  # (E, S, 8) each
+        names = (*est.reported, *(("lam",) if est.has_lambda else ()))
+        keep = [consistency.COVERAGE_NAMES.index(q) for q in names]
+        diverged = np.asarray(runs.diverged)
+        for i, e in enumerate(np.asarray(rep.offsets)):
+            ok = ~diverged[i]
+            row = {"estimator": est.name, "e": float(e), "quantities": {},
+                   "diverged": int((~ok).sum()), "runs": int(ok.size)}  # fmt: skip
+            if ok.any():
+                row["quantities"] = consistency.coverage_table(
+                    names, covered[i][:, keep], z2[i][:, keep], counted[i][:, keep], ok
+                )
+            else:
+                row["note"] = f"all {ok.size} runs diverged"
+            rows.append(row)
     return rows
 
 

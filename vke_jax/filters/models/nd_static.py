@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ...vehicle.body import heave_pitch_accelerations, normal_loads, planar_accelerations
-from ...vehicle.tire import tire_forces
+from ...vehicle.tire import is_load_linear, tire_forces
 from .nonlinear_deterministic import ND_BOUNDS, AbstractNDModel
 
 ND_STATIC_STATE_NAMES = ("vx", "vy", "r", "lam")
@@ -41,6 +41,13 @@ def static_forces(vx, vy, r, omega_f, omega_r, delta, lam, vehicle, tire):
         vx, vy [m/s], r [rad/s], omega_f, omega_r [rad/s], delta [rad], lam [-]: as
             `tire_forces`. vehicle, tire: the parameters.
     """
+    if not is_load_linear(tire):
+        raise ValueError(
+            "the static-load-transfer ND model (nd_static) solves the pitch balance in closed "
+            "form, which needs tire forces proportional to the normal load (Burckhardt); "
+            "Magic Formula forces are not. Use the 8-state ND model ('nd') with a Magic "
+            "Formula tire, whose loads come from its suspension states."
+        )
     p = vehicle
     Fzf0, Fzr0 = normal_loads(0.0, 0.0, p)
     unit = tire_forces(vx, vy, r, omega_f, omega_r, delta, 1.0, 1.0, lam, p, tire)

@@ -26,7 +26,7 @@ from ...vehicle.body import (
     suspension_forces,
 )
 from ...vehicle.params import DEFAULT_R0, BurckhardtParams, VehicleParams
-from ...vehicle.tire import tire_forces
+from ...vehicle.tire import TireParams, tire_forces
 from ..ekf import AbstractDesignModel, select_signals
 from ._record import sensor_record
 
@@ -53,7 +53,8 @@ class AbstractNDModel(AbstractDesignModel):
     (`state_names`), the tire forces at a state (`forces`) and the dynamics.
 
     Attributes:
-        vehicle, tire: the parameters the filter believes (default: the true ones).
+        vehicle, tire: the parameters the filter believes (default: the true ones); the
+            tire law as `tire_forces` takes it (Burckhardt, Magic Formula, or a pair).
         Q: (n, n) process-noise spectral density (thesis: 0).
         R: (3, 3) per-sample covariance of [r, ax, ay] (thesis: diag(1e-5, .01, .01)).
         wheel_speed_noise: (2, 2) covariance of the measured wheel speeds [rad^2/s^2], or
@@ -64,7 +65,7 @@ class AbstractNDModel(AbstractDesignModel):
     """
 
     vehicle: VehicleParams
-    tire: BurckhardtParams
+    tire: TireParams
     Q: Float[Array, "n n"]
     R: Float[Array, "3 3"]
     wheel_speed_noise: Float[Array, "2 2"] | None
@@ -72,7 +73,7 @@ class AbstractNDModel(AbstractDesignModel):
     def __init__(
         self,
         vehicle: VehicleParams | None = None,
-        tire: BurckhardtParams | None = None,
+        tire: TireParams | None = None,
         *,
         Q=0.0,
         q_lambda: ScalarLike | None = None,
@@ -153,51 +154,66 @@ class NonlinearDeterministicModel(AbstractNDModel):
         return ND_OUTPUT_NAMES
 
     def _terms(self, x, u):
-        vx, vy, r, zs, zs_dot, theta, theta_dot, lam = x
-        delta, omega_f, omega_r = u[0], u[1], u[2]
-        Sf, Sr = suspension_forces(zs, theta, zs_dot, theta_dot, self.vehicle)
-        Fzf, Fzr = normal_loads(Sf, Sr, self.vehicle)
-        forces = tire_forces(
-            vx, vy, r, omega_f, omega_r, delta, Fzf, Fzr, lam, self.vehicle, self.tire
-        )
-        return Sf, Sr, forces
+        return nd_terms(x, u, self.vehicle, self.tire)
 
     def forces(self, x, u):
         return self._terms(x, u)[2]
 
     def dynamics(self, x, u):
-        Sf, Sr, forces = self._terms(x, u)
-        vx_dot, vy_dot, r_dot, _, _ = planar_accelerations(
-            x[0], x[1], x[2], u[0], forces, self.vehicle
-        )
-        zs_ddot, theta_ddot = heave_pitch_accelerations(Sf, Sr, u[0], forces, self.vehicle)
-        return jnp.stack(
-            [vx_dot, vy_dot, r_dot, x[4], zs_ddot, x[6], theta_ddot, jnp.zeros_like(x[7])]
-        )
+        return nd_dynamics(x, u, self.vehicle, self.tire)
 
     def is_plausible(self, x):
-        # Far outside these the tire model is evaluated where it means nothing (negative
-        # normal loads, a car faster than 1 km/s, friction 100x the road's).
-        return (
-            (x[0] > 0.0)
-            & (x[0] < 1e3)
-            & (jnp.abs(x[1]) < 1e3)
-            & (jnp.abs(x[3]) < 10.0)
-            & (jnp.abs(x[5]) < 10.0)
-            & (jnp.abs(x[7]) < 100.0)
-        )
+        return nd_is_plausible(x)
 
     def state_bounds(self):
-        # Physical ranges (used with FilterOptions(constrain=True)): a passenger car's
-        # suspension travel and pitch, their rates, and a friction scale between ice and
-        # the best dry road. vx, vy and r are left free. NumPy constants: the core skips
-        # the unbounded states at trace time.
-        b = ND_BOUNDS
-        lo = np.array([-np.inf] * 3 + [-b["z_s"], -b["z_s_dot"], -b["theta"], -b["theta_dot"]]
-                      + [b["lam"][0]])  # fmt: skip
-        hi = np.array([np.inf] * 3 + [b["z_s"], b["z_s_dot"], b["theta"], b["theta_dot"]]
-                      + [b["lam"][1]])  # fmt: skip
-        return lo, hi
+        return nd_state_bounds()
+
+
+def nd_terms(x, u, vehicle: VehicleParams, tire: TireParams):
+    """Suspension forces (Sf, Sr) [N] and tire forces (Fxf, Fyf, Fxr, Fyr) [N] of the
+    8-state ND model at state x (8,) and input u = [delta, omega_f, omega_r] (3,)."""
+    vx, vy, r, zs, zs_dot, theta, theta_dot, lam = x
+    delta, omega_f, omega_r = u[0], u[1], u[2]
+    Sf, Sr = suspension_forces(zs, theta, zs_dot, theta_dot, vehicle)
+    Fzf, Fzr = normal_loads(Sf, Sr, vehicle)
+    forces = tire_forces(vx, vy, r, omega_f, omega_r, delta, Fzf, Fzr, lam, vehicle, tire)
+    return Sf, Sr, forces
+
+
+def nd_dynamics(x, u, vehicle: VehicleParams, tire: TireParams) -> Float[Array, " 8"]:
+    """x_dot (8,) of the ND model (lambda_dot = 0) at state x (8,) and input u (3,)."""
+    Sf, Sr, forces = nd_terms(x, u, vehicle, tire)
+    vx_dot, vy_dot, r_dot, _, _ = planar_accelerations(x[0], x[1], x[2], u[0], forces, vehicle)
+    zs_ddot, theta_ddot = heave_pitch_accelerations(Sf, Sr, u[0], forces, vehicle)
+    return jnp.stack([vx_dot, vy_dot, r_dot, x[4], zs_ddot, x[6], theta_ddot, jnp.zeros_like(x[7])])
+
+
+def nd_is_plausible(x) -> Array:
+    """The ND divergence check on the 8 states [vx, vy, r, z_s, z_s_dot, theta, theta_dot,
+    lam]."""
+    # Far outside these the tire model is evaluated where it means nothing (negative
+    # normal loads, a car faster than 1 km/s, friction 100x the road's).
+    return (
+        (x[0] > 0.0)
+        & (x[0] < 1e3)
+        & (jnp.abs(x[1]) < 1e3)
+        & (jnp.abs(x[3]) < 10.0)
+        & (jnp.abs(x[5]) < 10.0)
+        & (jnp.abs(x[7]) < 100.0)
+    )
+
+
+def nd_state_bounds() -> tuple[np.ndarray, np.ndarray]:
+    """(lo (8,), hi (8,)): the ND states' physical ranges (`ND_BOUNDS`), +-inf on vx, vy, r."""
+    # A passenger car's suspension travel and pitch, their rates, and a friction scale
+    # between ice and the best dry road. NumPy constants: the core skips the unbounded
+    # states at trace time.
+    b = ND_BOUNDS
+    lo = np.array([-np.inf] * 3 + [-b["z_s"], -b["z_s_dot"], -b["theta"], -b["theta_dot"]]
+                  + [b["lam"][0]])  # fmt: skip
+    hi = np.array([np.inf] * 3 + [b["z_s"], b["z_s_dot"], b["theta"], b["theta_dot"]]
+                  + [b["lam"][1]])  # fmt: skip
+    return lo, hi
 
 
 def nd_initial_state(

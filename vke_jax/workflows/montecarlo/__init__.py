@@ -20,31 +20,41 @@ program per chunk shape:
   named "batch", the runs' inputs placed with `NamedSharding(mesh, P("batch"))`, the data
   all runs share (the estimators' design models, a common plant) baked into the executable
   as constants, the per-device work written with `jax.shard_map`. There are no
-  collectives: each device reduces its own runs and the host pools the per-device means.
+  collectives inside the program: each device reduces its own runs and the host pools the
+  per-device means (with several processes, an all-gather brings them to every host).
 
 The package by job: `batch` (the batch description, its checks, the dispersion draws),
 `program` (the per-device program and its bounded compile cache), `executor` (the chunk
-loop, `monte_carlo`), `result` (`MonteCarloResult`, its reductions and `summary()`).
+loop, `monte_carlo`), `result` (`MonteCarloResult`, its reductions and `summary()`),
+`distributed` (joining other processes, placing and gathering across them).
 
 Devices. On CPU, JAX exposes one device unless told otherwise *before it initialises its
 backend*: `jax.config.update("jax_num_cpu_devices", K)` at the start of the program (or
 `XLA_FLAGS=--xla_force_host_platform_device_count=K`); `vke montecarlo --devices K` does
 this for you. A GPU machine shows its GPUs as devices.
 
-Multi-host recipe (a cluster of hosts, each with its local accelerators): start the same
-script on every host and call, before anything else touches JAX,
+Many hosts (`distributed`): one process per host joins JAX's distributed runtime and all
+of them run one batch. Each process calls, with its own index I,
 
-    jax.distributed.initialize(coordinator_address="host0:1234", num_processes=H,
-                               process_id=i)
+    monte_carlo(..., coordinator="host0:1234", num_processes=N, process_id=I)
 
-(on SLURM or Cloud TPU the arguments are found automatically: `jax.distributed.initialize()`).
-`jax.devices()` then lists the devices of all hosts, and `monte_carlo(..., devices=None)`
-builds its mesh over all of them. Every process must call `monte_carlo` with the same batch
-(same offsets, seeds and key): each places its local part of every chunk and runs the same
-program; per-run results are gathered to every host by `jax.device_get` of the outputs
-(with `jax.experimental.multihost_utils.process_allgather` where arrays are not fully
-addressable). Write the files from process 0 only (`jax.process_index() == 0`). The
-single-host paths (1 device, 2 CPU devices, 1 GPU) are what the tests check.
+(or `vke montecarlo --coordinator host0:1234 --num-processes N --process-id I`); on SLURM,
+`coordinator="auto"` (`--coordinator auto`) calls `jax.distributed.initialize()` without
+arguments, which reads the coordinator, count and index from the job. A script that calls
+`jax.distributed.initialize(...)` itself, before any other JAX work, needs no keywords. The
+mesh then spans the devices of every process (`devices=None`); each process places its own
+devices' share of every chunk, runs the same program, and gets every run's results back by
+an all-gather (gloo over TCP on CPU), so every process returns the whole
+`MonteCarloResult`; process 0 writes the files (`vke montecarlo` does; others write
+nothing). Identical in every process: the batch (offsets, seeds, dispersion key, manoeuvre,
+vehicle, tire), the estimators and their settings, rate, duration, window, chunk size,
+solver settings, the per-process device count, and the package, JAX and diffrax versions
+(the same program must compile everywhere). `tests/test_multiprocess.py` checks that two
+processes on 127.0.0.1 write the metrics.json and runs.csv of one process (to 1e-12).
+
+Failures inside the program are result flags, not host callbacks (which would keep the
+executable out of JAX's persistent compilation cache): a failed plant solve comes back
+per run and the host raises diffrax's reason after the chunk.
 
 Example:
     >>> import numpy as np

@@ -10,12 +10,14 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from ..._constants import WINDOW
+from ..._solver_stats import failure_message
 from ..._types import ArrayLike, PRNGKeyArray, RealLike
 from ...estimators import AbstractEstimator, get_estimators
 from ...vehicle.maneuvers import AbstractManeuver
 from ...vehicle.params import DEFAULT_R0, BurckhardtParams, VehicleParams
-from ...vehicle.plant import sample_times
+from ...vehicle.plant import SPEED_MESSAGE, sample_times
 from . import batch as _batch
+from . import distributed
 from .batch import Batch, Dispersion
 from .program import ProgramConfig, executable, program_estimators
 from .result import MonteCarloResult, pool_blocks
@@ -46,12 +48,21 @@ def monte_carlo(
     rtol: RealLike = 1e-8,
     atol: RealLike = 1e-8,
     max_steps: int = 16384,
+    coordinator: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
 ) -> MonteCarloResult:
     """Run a batch of simulations and estimators; return per-run metrics.
 
     Run i has offset `offsets[i]` (the filters' prior x0 = [vx0 - e, e, e, ...]), sensor
     noise from `jax.random.key(seeds[i])`, and (with a dispersion) its own vehicle, tire,
     manoeuvre scalars and initial speed. All inputs are checked before anything compiles.
+
+    Several processes (one per host) run one batch together when each calls
+    `monte_carlo` with the same arguments and its own `process_id` (or after
+    `jax.distributed.initialize` of its own): the mesh spans the devices of all processes,
+    each runs its share of every chunk, and every process returns the whole result
+    (`distributed` says how; write files from process 0 only).
 
     Args:
         offsets: (B,) initial offsets e [m/s, m/s, rad/s], B >= 1.
@@ -74,22 +85,33 @@ def monte_carlo(
         chunk_size: runs per chunk (rounded up to a multiple of the device count; default
             `DEFAULT_CHUNK` per device, or the whole batch if smaller).
         devices: a device count (the first K of `jax.devices()`), a list of devices, or
-            None for all.
+            None for all (with several processes: every device of every process).
         keep: return full trajectories for the first `keep` runs.
         progress: show a tqdm progress bar over chunks.
         rtol, atol, max_steps: plant solver settings (see `simulate`).
+        coordinator: "HOST:PORT" of process 0 (the same in every process), or "auto" for
+            `jax.distributed.initialize()` without arguments (SLURM). None: one process, or
+            a runtime the caller started. Must come before any other JAX work.
+        num_processes, process_id: the number of processes and this one's index in
+            [0, num_processes) (with "HOST:PORT").
 
     Returns:
         A `MonteCarloResult`.
 
     Raises:
         ValueError: an empty batch, unknown estimators, offsets or dispersions that put an
-            initial speed at or below `MIN_SPEED`, more devices than exist, bad chunk size.
+            initial speed at or below `MIN_SPEED`, more devices than exist, bad chunk size,
+            bad distributed arguments or a process without a device.
+        RuntimeError: a run's plant solve failed (diffrax's reason, e.g. too few
+            `max_steps`), checked on the host after each chunk.
     """
     wall_start = time.perf_counter()
+    # First: joining the distributed runtime is only possible before JAX's backend starts.
+    distributed.initialize(coordinator, num_processes, process_id)
     ests = get_estimators(estimators)
     e, seed = _batch.check_offsets_seeds(offsets, seeds)
     devs = _batch.resolve_devices(devices)
+    distributed.check_devices(devs)
     chunk = _batch.chunk_length(chunk_size, e.shape[0], len(devs))
     keep, window, R0_matrix, band = _batch.check_settings(
         keep=keep, runs=e.shape[0], window=window, rate=rate, duration=duration,
@@ -130,7 +152,7 @@ def _chunk_inputs(batch: Batch, chunk: int, split: NamedSharding):
         valid = idx < batch.runs
         idx = np.minimum(idx, batch.runs - 1)
         part = jax.tree.map(lambda a: a[idx], inputs) | {"valid": valid}
-        return jax.device_put(part, split), valid
+        return distributed.place(part, split), valid
 
     return chunk_inputs
 
@@ -152,13 +174,15 @@ def _run_chunks(config, shared, batch: Batch, devs, chunk, keep, progress) -> di
     run_start = time.perf_counter()
     per_run, blocks, kept = [], [], []
     pending = (compiled(first), first_valid)
-    bar = tqdm(total=n_chunks, disable=not progress, desc="monte carlo", unit="chunk")
+    bar = tqdm(total=n_chunks, disable=not (progress and distributed.is_writer()),
+               desc="monte carlo", unit="chunk")  # fmt: skip
     for c in range(n_chunks):
         out, valid = pending
         if c + 1 < n_chunks:  # dispatch the next chunk before reading this one back
             nxt, nvalid = chunk_inputs(c + 1)
             pending = (compiled(nxt), nvalid)
-        out = jax.device_get(out)
+        out = distributed.gather(out)
+        _check_plant(out, valid, c * chunk)
         per_run.append(jax.tree.map(lambda a, valid=valid: np.asarray(a)[valid], out.per_run))
         blocks.append(out.blocks)
         if keep and c * chunk < keep:
@@ -179,3 +203,22 @@ def _run_chunks(config, shared, batch: Batch, devs, chunk, keep, progress) -> di
         "compile_s": compile_s,
         "run_s": run_s,
     }
+
+
+def _check_plant(out, valid: np.ndarray, first: int) -> None:
+    """Raise RuntimeError when a run's plant solve failed (the program's flags, on the host).
+
+    Args:
+        out: the chunk's gathered `ChunkOutput`. valid: (chunk,) the real (unpadded) runs.
+        first: the batch index of the chunk's first run.
+    """
+    bad = valid & ~np.asarray(out.plant_ok)
+    if not bad.any():
+        return
+    j = int(np.argmax(bad))
+    code = int(np.asarray(out.plant_result)[j])
+    # A failed solve has diffrax's code; a successful one flagged bad started below MIN_SPEED.
+    why = failure_message(code) if code else SPEED_MESSAGE
+    raise RuntimeError(
+        f"the plant's solve failed in {int(bad.sum())} run(s), first in run {first + j}: {why}"
+    )

@@ -78,11 +78,16 @@ class ChunkOutput(NamedTuple):
     Attributes:
         per_run: {name: `RunMetrics`} (chunk,). blocks: {name: `BlockMeans`} (devices,).
         kept: `KeptRuns` (chunk,) or None.
+        plant_ok, plant_result: (chunk,) each run's plant solve succeeded, and diffrax's
+            result code (the program raises nothing: the host checks these flags, so the
+            executable holds no host callback and the persistent cache can keep it).
     """
 
     per_run: dict
     blocks: dict
     kept: KeptRuns | None
+    plant_ok: jax.Array
+    plant_result: jax.Array
 
 
 def program_estimators(estimators: tuple[AbstractEstimator, ...]) -> tuple:
@@ -156,6 +161,12 @@ def _run_one(config: ProgramConfig, estimators, traj, e, seed):
         else:
             index = run.result.diverged_index
             div_time = jnp.where(run.diverged, ts[jnp.minimum(index, ts.shape[0] - 1)], jnp.nan)
+        # Coverage sums over the window (3 x 8 numbers a run, no per-sample series kept).
+        covered, z2, counted = consistency.coverage_sums(
+            jnp.concatenate([err, (run.lam - traj.lam)[:, None]], axis=-1),
+            jnp.concatenate([run.std, run.lam_std[:, None]], axis=-1),
+            mask,
+        )
         metrics[est.name] = RunMetrics(
             rmse=jnp.where(reported, rmse(run.estimate, truth, mask), jnp.nan),
             nees_mean=jnp.sum(w * nees_t) / jnp.sum(w),
@@ -166,6 +177,9 @@ def _run_one(config: ProgramConfig, estimators, traj, e, seed):
             lam_rmse=lam_rmse,
             lam_recovery_time=lam_rec,
             nonfinite=~finite,
+            covered=covered,
+            z2_sum=z2,
+            counted=counted,
         )
         series[est.name] = _Series(nees_t, nis_t, err, run.estimate, run.std, run.lam)
     return metrics, series, truth, traj.lam
@@ -194,7 +208,7 @@ def _local_program(config: ProgramConfig, shared, batch) -> ChunkOutput:
     estimators = eqx.combine(shared["estimators"], config.estimators)
     ts = sample_times(config.rate, config.duration)
     sim_kwargs = dict(ts=ts, rtol=config.rtol, atol=config.atol, max_steps=config.max_steps,
-                      record_steps=False)  # fmt: skip
+                      record_steps=False, throw=False)  # fmt: skip
 
     def sim(vehicle, tire, maneuver, vx0):
         return simulate(vehicle, tire, maneuver, initial_state(vx0, vehicle), **sim_kwargs)
@@ -215,7 +229,12 @@ def _local_program(config: ProgramConfig, shared, batch) -> ChunkOutput:
     if config.keep:
         runs = {n: KeptRun(s.estimate, s.std, s.lam) for n, s in series.items()}
         kept = KeptRuns(truth=truth, truth_lam=truth_lam, runs=runs)
-    return ChunkOutput(per_run=per_run, blocks=blocks, kept=kept)
+    runs_shape = batch["e"].shape
+    return ChunkOutput(
+        per_run=per_run, blocks=blocks, kept=kept,
+        plant_ok=jnp.broadcast_to(trajs.stats.success, runs_shape),
+        plant_result=jnp.broadcast_to(trajs.stats.result, runs_shape),
+    )  # fmt: skip
 
 
 def fingerprint(tree) -> str:
@@ -231,7 +250,9 @@ def fingerprint(tree) -> str:
 
 def _shapes(tree):
     leaves, treedef = jax.tree.flatten(tree)
-    return treedef, tuple((np.shape(x), np.asarray(x).dtype.str) for x in leaves)
+    # The dtype without reading the values (a multi-process array has no local copy of them).
+    dtypes = (np.dtype(x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype) for x in leaves)
+    return treedef, tuple((np.shape(x), d.str) for x, d in zip(leaves, dtypes, strict=True))
 
 
 _EXECUTABLES: collections.OrderedDict = collections.OrderedDict()
@@ -258,8 +279,12 @@ def executable(config: ProgramConfig, mesh: Mesh, shared, batch) -> tuple:
     if key in _EXECUTABLES:
         _EXECUTABLES.move_to_end(key)
         return _EXECUTABLES[key], 0.0
+
+    def monte_carlo_chunk(batch):  # names the compiled module (jit_monte_carlo_chunk)
+        return _local_program(config, shared, batch)
+
     program = jax.shard_map(
-        lambda batch: _local_program(config, shared, batch),
+        monte_carlo_chunk,
         mesh=mesh,
         in_specs=(P("batch"),),
         out_specs=P("batch"),

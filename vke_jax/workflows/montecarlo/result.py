@@ -28,6 +28,10 @@ class RunMetrics(NamedTuple):
         lam_rmse: (B,) lambda RMSE over the window [-]; lam_recovery_time: (B,) [s]; both
             NaN for an estimator without lambda.
         nonfinite: (B,) bool, a NaN or inf in a reported estimate.
+        covered, z2_sum, counted: (B, 8) `consistency.coverage_sums` over the window of
+            [vx, vy, r, Fxf, Fyf, Fxr, Fyr, lam] (`consistency.COVERAGE_NAMES`): samples
+            with |error| <= 3 std, the sum of (error / std)^2, and the samples with a
+            finite error and std.
     """
 
     rmse: np.ndarray
@@ -39,6 +43,9 @@ class RunMetrics(NamedTuple):
     lam_rmse: np.ndarray
     lam_recovery_time: np.ndarray
     nonfinite: np.ndarray
+    covered: np.ndarray
+    z2_sum: np.ndarray
+    counted: np.ndarray
 
 
 class StepMetrics(NamedTuple):
@@ -160,12 +167,15 @@ class MonteCarloResult(eqx.Module):
 
     def summary(self, probability: float = 0.95) -> dict:
         """{estimator: {"rmse_mean", "rmse_p95", "rmse_std": {q: ...}, "diverged",
-        "nonfinite", "anees", "anis", "nees_bounds", "nis_bounds", ...}}.
+        "nonfinite", "anees", "anis", "nees_bounds", "nis_bounds", "consistency", ...}}.
 
         RMSE statistics are over the runs that did not diverge (`stats_over_runs`);
         "anees"/"anis" are the per-sample ANEES/ANIS averaged over the window, and the
-        bounds are `chi2_bounds` for that number of runs. The lambda entries are there for
-        estimators with lambda.
+        bounds are `chi2_bounds` for that number of runs. "consistency" is {q: {"cover3",
+        "msz"}}: 3-sigma coverage and mean (error / std)^2 of each reported quantity (and
+        "lam") over the window and the good runs, `consistency.coverage_table` ({} without a
+        std, None when every run diverged). The lambda entries are there for estimators with
+        lambda.
         """
         in_window = (self.ts >= self.window[0]) & (self.ts <= self.window[1])
         out = {}
@@ -188,6 +198,7 @@ class MonteCarloResult(eqx.Module):
                     )
                 else:
                     entry["a" + stat], entry[stat + "_bounds"] = None, None
+            entry["consistency"] = _consistency_entry(est, run)
             if est.has_lambda:
                 entry.update(_lambda_entries(run))
             out[est.name] = entry
@@ -210,6 +221,19 @@ def _rmse_entries(est, run: RunMetrics) -> dict:
         entry["converge_time_median"][q] = float(np.median(tc[done])) if done.any() else None
         entry["converged_fraction"][q] = float(done.mean()) if tc.size else None
     return entry
+
+
+def _consistency_entry(est, run: RunMetrics) -> dict | None:
+    """{q: {"cover3", "msz"}} over the window and the runs that did not diverge (None when
+    all diverged); a quantity without a std (NaN everywhere) is absent."""
+    ok = ~np.asarray(run.diverged, bool)
+    if not ok.any():
+        return None
+    names = (*est.reported, *(("lam",) if est.has_lambda else ()))
+    keep = [consistency.COVERAGE_NAMES.index(q) for q in names]
+    return consistency.coverage_table(
+        names, run.covered[:, keep], run.z2_sum[:, keep], run.counted[:, keep], ok
+    )
 
 
 def _lambda_entries(run: RunMetrics) -> dict:

@@ -34,7 +34,7 @@ class TuningBatch(eqx.Module):
 
 
 def tuning_batches(
-    n_train: int, n_test: int, e: float, rate: float, duration: float
+    n_train: int, n_test: int, e: float, rate: float, duration: float, *, tire=None
 ) -> tuple[Trajectory, TuningBatch, TuningBatch]:
     """The true run of the thesis manoeuvre and its training / held-out batches.
 
@@ -42,12 +42,14 @@ def tuning_batches(
         n_train, n_test: seeds of each batch (training seeds 0.., held-out 1000..).
         e: initial offset of the filters [m/s, m/s, rad/s].
         rate: sensor rate [Hz]. duration: run length [s].
+        tire: the plant's tire law (default: the thesis' Burckhardt tire).
 
     Returns:
         (traj, train, test): the trajectory (T samples) and the two `TuningBatch`es,
         z of shape (n_train, T, 5) and (n_test, T, 5).
     """
-    traj = simulate(VehicleParams(), BurckhardtParams(), ThesisManeuver(), rate=rate,
+    tire = BurckhardtParams() if tire is None else tire
+    traj = simulate(VehicleParams(), tire, ThesisManeuver(), rate=rate,
                     duration=duration)  # fmt: skip
 
     def batch(seeds):

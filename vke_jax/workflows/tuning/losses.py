@@ -150,6 +150,11 @@ def make_loss(
     if options is not None:
         est = est.replace(options=options)
     scales = {**DEFAULT_SCALES, **(scales or {})}
+    if kind == "nees":  # an unobservable quantity has a NaN std (no NEES): left out
+        quantities = [q for q in quantities if q not in getattr(est, "unobservable", ())]
+        if not quantities:
+            raise ValueError(f"the nees loss has no quantity left: {est.name} reports no "
+                             "std of the ones asked for; choose others.")  # fmt: skip
     idx = jnp.array([ESTIMATE_NAMES.index(q) for q in quantities])
     scale = jnp.array([scales[q] for q in quantities])
 

@@ -11,6 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ...estimators import AbstractEstimator
+from ...vehicle.magic_formula import MagicFormulaParams, coefficient_names
+from ...vehicle.params import BurckhardtParams
 from .losses import (
     ROBUST_ND_NLL,
     smoothing_width,
@@ -19,7 +21,10 @@ from .losses import (
 )
 from .transforms import Trainable
 
-TUNE_TARGETS = ("q", "r", "burckhardt", "lambda-noise")
+TUNE_TARGETS = ("q", "r", "burckhardt", "lambda-noise", "tire")
+# The Magic Formula coefficients "tire" tunes by default: the slip and cornering stiffnesses,
+# the ones the thesis' sensors identify (docs/model.md, "Magic Formula tyres").
+DEFAULT_TIRE_KEYS = ("PKX1", "PKY1")
 # The keys of `vke tune --init` (see `initial_model`).
 INIT_KEYS = ("c1", "c2", "c3", "q_lambda", "q", "r")
 
@@ -36,7 +41,10 @@ def lambda_index(model) -> int | None:
 
 
 def preset_trainables(
-    estimator: str | AbstractEstimator, targets: Sequence[str]
+    estimator: str | AbstractEstimator,
+    targets: Sequence[str],
+    *,
+    tire_keys: Sequence[str] = DEFAULT_TIRE_KEYS,
 ) -> list[Trainable]:
     """The trainables behind `vke tune --tune ...` for the estimator's design model.
 
@@ -53,10 +61,15 @@ def preset_trainables(
       wheel-speed noise in the inputs and by the samples right after the friction drop.
     - "lambda-noise" (a model with a state "lam", e.g. ND): the random-walk intensity
       Q[i, i] of lambda (i = 7 in the ND model).
+    - "tire" (a model whose `tire` is one `MagicFormulaParams`): the coefficients
+      `tire_keys` (default `DEFAULT_TIRE_KEYS`, PKX1 and PKY1), the others frozen; a
+      positive one log-parametrised, any other as it is. The peaks PDX1, PDY1 trade off
+      with lambda as c1 does.
 
     Args:
         estimator: a registered name or an estimator with a design model.
         targets: entries of `TUNE_TARGETS`.
+        tire_keys: the Magic Formula coefficients of "tire".
 
     Raises:
         ValueError: an unknown target, or one the estimator's model does not have.
@@ -71,17 +84,39 @@ def preset_trainables(
         elif target == "r":
             out.append(Trainable("R", lambda m: m.R, "diag_exp"))
         elif target == "burckhardt":
-            if not has_tire(est.model):
+            if not has_tire(est.model) or not isinstance(est.model.tire, BurckhardtParams):
                 raise ValueError(f"--tune {target} needs the ND filter (--filter nd) or "
                                  f"another with a tire model; {est.name} has none.")  # fmt: skip
             out.append(Trainable("c2", lambda m: m.tire.c2, "exp"))
             out.append(Trainable("c3", lambda m: m.tire.c3, "exp"))
+        elif target == "tire":
+            out.extend(_tire_trainables(est, tire_keys))
         else:
             i = lambda_index(est.model)
             if i is None:
                 raise ValueError(f"--tune {target} needs the ND filter (--filter nd) or "
                                  f"another with a state lam; {est.name} has none.")  # fmt: skip
             out.append(Trainable("q_lambda", lambda m: m.Q, "exp", index=(i, i)))
+    return out
+
+
+def _tire_trainables(est, keys: Sequence[str]) -> list[Trainable]:
+    tire = getattr(est.model, "tire", None) if est.model is not None else None
+    if not isinstance(tire, MagicFormulaParams):
+        raise ValueError(f"--tune tire needs a filter whose design model has a Magic Formula "
+                         f"tyre (e.g. --filter nd --tire FILE.tir); {est.name}'s has "
+                         f"{type(tire).__name__ if tire is not None else 'none'}; for "
+                         "Burckhardt's curve use --tune burckhardt.")  # fmt: skip
+    known = coefficient_names()
+    unknown = [k for k in keys if k not in known]
+    if unknown or not keys:
+        raise ValueError(f"unknown Magic Formula coefficients {unknown}; choose from the "
+                         f".tir keys {', '.join(known)}.")  # fmt: skip
+    out = []
+    for key in keys:
+        positive = float(np.asarray(getattr(tire, key))) > 0
+        out.append(Trainable(key, lambda m, k=key: getattr(m.tire, k),
+                             "exp" if positive else "identity"))  # fmt: skip
     return out
 
 

@@ -13,7 +13,14 @@ from ...vehicle.params import BurckhardtParams
 from .batches import TuningBatch, held_out_rmse, tuning_batches
 from .fitting import FitResult, fit
 from .losses import DEFAULT_SCALES, make_loss, tunable_estimator
-from .presets import has_tire, initial_model, nll_settings, preset_trainables, scale_tire_to_unit_c1
+from .presets import (
+    DEFAULT_TIRE_KEYS,
+    has_tire,
+    initial_model,
+    nll_settings,
+    preset_trainables,
+    scale_tire_to_unit_c1,
+)
 from .transforms import Trainable, float_leaves_as_arrays
 
 
@@ -83,7 +90,7 @@ def tuning_report(
         "wall_s": time.perf_counter() - started,
         "tuned": {t.name: np.asarray(t.get(params)) for t in trainables},
     }
-    if has_tire(params):
+    if has_tire(params) and isinstance(params.tire, BurckhardtParams):
         if "burckhardt" in targets:
             report["start_tire"] = {
                 "given": tire_coefficients(given.tire),
@@ -120,6 +127,9 @@ def run_tuning(
     duration: float = 3.0,
     progress: bool = True,
     log: Callable[[str], None] | None = None,
+    tire=None,
+    tire_keys: Sequence[str] = DEFAULT_TIRE_KEYS,
+    plant_tire=None,
 ) -> TuningOutcome:
     """Tune an estimator's design model on the simulated thesis manoeuvre (`vke tune`).
 
@@ -138,6 +148,11 @@ def run_tuning(
         e: initial offset of the filters [m/s, m/s, rad/s]. rate: sensor rate [Hz].
         duration: run length [s]. progress: show a progress bar.
         log: called with a line of text at each stage (e.g. `print`); None: silent.
+        tire: a tire law (e.g. a `MagicFormulaParams`) for the simulated plant and the
+            estimator's design model (which must have a tire); None: as they are.
+        tire_keys: the Magic Formula coefficients the "tire" target tunes.
+        plant_tire: the simulated plant's tire law when it differs from `tire` (e.g. the
+            true tyre, with `tire` a perturbed start); None: `tire`.
 
     Returns:
         A `TuningOutcome`.
@@ -149,7 +164,11 @@ def run_tuning(
         raise ValueError("test_seeds must be >= 1: the report always gives held-out figures.")
     say = log if log is not None else (lambda _text: None)
     est = tunable_estimator(estimator)
-    trainables = tuple(preset_trainables(est, targets))
+    if tire is not None:
+        if not has_tire(est.model):
+            raise ValueError(f"a tire was given but {est.name}'s design model has none.")
+        est = est.replace(model=eqx.tree_at(lambda m: m.tire, est.model, tire))
+    trainables = tuple(preset_trainables(est, targets, tire_keys=tire_keys))
     nll = nll_settings(est, loss, nll_dof, smoothing_s, rate)
     given = initial_model(est, targets, init or {})
     model0 = given
@@ -160,7 +179,8 @@ def run_tuning(
             f"{_tire_text(model0.tire)}")  # fmt: skip
     started = time.perf_counter()
     say(f"simulating; {train_seeds} training and {test_seeds} held-out seeds")
-    _, train, test = tuning_batches(train_seeds, test_seeds, e, rate, duration)
+    plant_tire = tire if plant_tire is None else plant_tire
+    _, train, test = tuning_batches(train_seeds, test_seeds, e, rate, duration, tire=plant_tire)
     loss_fn = make_loss(loss, est, scales=scales, dof=nll["dof"],
                         wheel_speed_smoothing=nll["wheel_speed_smoothing"])  # fmt: skip
     # Arrays traced, other leaves (an int setting of a model) static; Python floats made

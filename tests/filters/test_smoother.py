@@ -1,0 +1,345 @@
+"""The extended RTS smoother (`filters.smoother`).
+
+On a linear model whose A is nilpotent (A^3 = 0) the filter's discretisation is exact for the
+mean and Phi (RK4 and I + A h + (A h)^2/2 both equal exp(A h)), so filterpy's Kalman filter
+and `rts_smoother`, fed the filter's own Phi and Qd per interval, are the exact reference.
+"""
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+from helpers import tree_allclose
+from jax.test_util import check_grads
+
+import vke_jax as vk
+from vke_jax.estimators import record_signals
+from vke_jax.filters.continuous import ContinuousOptions
+from vke_jax.filters.ekf import (
+    AbstractDesignModel,
+    FilterOptions,
+    predict,
+    predict_with_transition,
+    run_filter,
+)
+from vke_jax.filters.smoother import smooth as _smooth
+
+TOL = 1e-9
+# One compiled program per record shape (eager scans would compile at every call).
+smooth = eqx.filter_jit(_smooth)
+
+
+class Nilpotent(AbstractDesignModel):
+    """x_dot = A x + B u + L w with A^3 = 0, z = C x + D u + v; u measured with noise."""
+
+    A: jax.Array
+    B: jax.Array
+    C: jax.Array
+    D: jax.Array
+    L: jax.Array
+    Q: jax.Array
+    R: jax.Array
+    Sigma_u: jax.Array | None
+    lo: tuple | None = None
+    limit: float = np.inf
+
+    @property
+    def state_names(self):
+        return ("a", "b", "c")
+
+    @property
+    def measurement_names(self):
+        return ("za", "zb")
+
+    def dynamics(self, x, u):
+        return self.A @ x + self.B @ u
+
+    def measurement(self, x, u):
+        return self.C @ x + self.D @ u
+
+    def process_noise(self):
+        return self.Q
+
+    def measurement_noise(self):
+        return self.R
+
+    def input_noise(self):
+        return self.Sigma_u
+
+    def noise_input(self, x, u):
+        return self.L
+
+    def is_plausible(self, x):
+        return jnp.all(jnp.abs(x) < self.limit)
+
+    def state_bounds(self):
+        if self.lo is None:
+            return None
+        return np.asarray(self.lo, float), np.full(3, np.inf)
+
+
+def nilpotent(**changes):
+    values = dict(
+        A=[[0.0, 1.0, 0.5], [0.0, 0.0, 2.0], [0.0, 0.0, 0.0]],
+        B=[[0.0], [0.5], [1.0]],
+        C=[[1.0, 0.0, 0.0], [0.0, 1.0, 0.3]],
+        D=[[0.0], [0.2]],
+        L=[[1.0, 0.0], [0.0, 0.0], [0.0, 1.0]],
+        Q=[[0.3, 0.0], [0.0, 0.1]],
+        R=[[0.05, 0.01], [0.01, 0.2]],
+        Sigma_u=[[0.4]],
+    )
+    values.update(changes)
+    static = {k: values.pop(k) for k in ("lo", "limit") if k in values}
+    arrays = {k: None if v is None else jnp.asarray(v, float) for k, v in values.items()}
+    return Nilpotent(**arrays, **static)
+
+
+X0 = np.array([0.5, -0.2, 0.1])
+P0 = np.diag([2.0, 1.0, 0.5]) + 0.1
+
+
+def records(T=50, *, seed=0, missing_rows=0.2):
+    """Non-uniform times, zero input (filterpy's RTS has no input term), missing rows."""
+    rng = np.random.default_rng(seed)
+    ts = np.concatenate([[0.0], np.cumsum(rng.uniform(0.01, 0.08, T - 1))])
+    us = np.zeros((T, 1))
+    zs = rng.normal(0.0, 1.0, (T, 2)) + np.sin(ts)[:, None]
+    zs[rng.uniform(size=T) < missing_rows] = np.nan
+    return ts, us, zs
+
+
+def filterpy_reference(model, ts, us, zs, substeps):
+    """filterpy's Kalman filter and RTS smoother with the core's Phi and Qd per interval."""
+    n = len(X0)
+
+    @jax.jit
+    @jax.vmap
+    def transition(u, dt):
+        x = jnp.asarray(X0)  # A, G do not depend on x here
+        _, _, Phi = predict_with_transition(model, x, jnp.eye(n), u, dt, substeps=substeps)
+        _, Qd = predict(model, x, jnp.zeros((n, n)), u, dt, substeps=substeps)
+        return Phi, Qd
+
+    Phi, Qd = transition(jnp.asarray(us[:-1]), jnp.asarray(np.diff(ts)))
+    Fs = [np.eye(n), *np.asarray(Phi)]
+    Qs = [np.zeros((n, n)), *np.asarray(Qd)]
+    C, D, R, S_u = (np.asarray(getattr(model, k)) for k in ("C", "D", "R", "Sigma_u"))
+    kf = KalmanFilter(dim_x=n, dim_z=2)
+    kf.x, kf.P = X0.copy(), P0.copy()
+    kf.H, kf.R = C, R + D @ S_u @ D.T
+    z_list = [None if np.isnan(z).any() else z for z in zs]
+    means, covs, _, _ = kf.batch_filter(z_list, Fs=Fs, Qs=Qs)
+    # The method, whose Fs[k] (like batch_filter's) leads to sample k; the module-level
+    # rts_smoother indexes them by the sample they leave.
+    xs, Ps, _, _ = kf.rts_smoother(means, covs, Fs, Qs)
+    return means, covs, xs, Ps, Fs, Qs
+
+
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_linear_model_equals_filterpy_rts_smoother(substeps):
+    model = nilpotent()
+    ts, us, zs = records()
+    options = FilterOptions(substeps=substeps, full_covariance=True)
+    out = smooth(model, X0, P0, ts, us, zs, options=options)
+    means, covs, xs, Ps, Fs, Qs = filterpy_reference(model, ts, us, zs, substeps)
+    # The reference is right: its F, Q per step reproduce the core's predicted covariances.
+    assert tree_allclose(np.asarray(out.filtered.x), means, TOL, TOL)
+    assert tree_allclose(np.asarray(out.filtered.P), covs, TOL, TOL)
+    assert tree_allclose(np.asarray(out.smoothed.x), xs, TOL, TOL)
+    assert tree_allclose(np.asarray(out.smoothed.P), Ps, TOL, TOL)
+    assert not np.allclose(xs, means, atol=1e-3)  # smoothing changed something
+    # The filtered result is run_filter's.
+    assert tree_allclose(out.filtered, run_filter(model, X0, P0, ts, us, zs, options=options))
+
+
+def test_chunked_equals_one_pass_and_outputs_follow_the_covariance():
+    model = nilpotent()
+    ts, us, zs = records(T=37)
+    options = FilterOptions(full_covariance=True)
+    one = smooth(model, X0, P0, ts, us, zs, options=options)
+    for L in (7, 36):
+        assert tree_allclose(smooth(model, X0, P0, ts, us, zs, options=options, chunk_size=L),
+                             one)  # fmt: skip
+    sm = one.smoothed
+    assert tree_allclose(sm.outputs, sm.x)  # default outputs: the state
+    assert tree_allclose(sm.outputs_std, jnp.sqrt(sm.P_diag))
+    assert bool(jnp.all(sm.P_diag <= one.filtered.P_diag + 1e-12))
+
+
+def test_missing_samples_equal_removed_samples():
+    """Gaps (every entry missing) vs. the record without those rows. Exact because with
+    A^3 = 0, A G = 0 (noise on a and c... only where it does not propagate) and a constant
+    input, one prediction over two intervals equals two predictions."""
+    model = nilpotent(L=[[1.0], [0.0], [0.0]], Q=[[0.3]], Sigma_u=None)
+    ts, _, zs = records(T=40, missing_rows=0.0, seed=3)
+    us = np.full((40, 1), 0.7)
+    zs[5, 1] = np.nan  # a partly missing sample stays in both records
+    gaps = np.zeros(40, bool)
+    gaps[[3, 4, 11, 20, 21, 22, 39]] = True
+    with_gaps = zs.copy()
+    with_gaps[gaps] = np.nan
+    a = smooth(model, X0, P0, ts, us, with_gaps).smoothed
+    b = smooth(model, X0, P0, ts[~gaps], us[~gaps], zs[~gaps]).smoothed
+    assert tree_allclose(a.x[~gaps], b.x, 1e-10, 1e-12)
+    assert tree_allclose(a.P_diag[~gaps], b.P_diag, 1e-10, 1e-12)
+
+
+def test_bounds_hold_for_the_smoothed_moments():
+    ts, us, zs = records(T=40, missing_rows=0.0, seed=1)
+    zs = zs - 2.5  # pushes a below its bound
+    lo = (0.0, -np.inf, -np.inf)
+    free = smooth(nilpotent(), X0, P0, ts, us, zs).smoothed
+    assert float(jnp.min(free.x[:, 0])) < -0.5
+    bounded = nilpotent(lo=lo)
+    out = smooth(bounded, X0, P0, ts, us, zs, options=FilterOptions(constrain=True))
+    assert bool(jnp.all(out.smoothed.x[:, 0] > 0.0))
+    assert bool(jnp.all(out.filtered.x[:, 0] > 0.0))
+    # A bound far away changes nothing.
+    far = smooth(nilpotent(lo=(-1e3, -np.inf, -np.inf)), X0, P0, ts, us, zs,
+                 options=FilterOptions(constrain=True)).smoothed  # fmt: skip
+    assert tree_allclose(far.x, free.x) and tree_allclose(far.P_diag, free.P_diag)
+
+
+def test_a_diverged_run_is_smoothed_up_to_the_divergence():
+    ts, us, zs = records(T=30, missing_rows=0.0)
+    model = nilpotent(limit=50.0)
+    bad = zs.copy()
+    bad[20, 0] = 1e4  # an absurd sample: the estimate leaves the plausible range there
+    out = smooth(model, X0, P0, ts, us, bad)
+    sm, filt = out.smoothed, out.filtered
+    assert bool(sm.diverged) and int(sm.diverged_index) == 20 == int(filt.diverged_index)
+    assert tree_allclose(sm.x[20:], filt.x[20:])  # the filter's held estimate
+    head = smooth(model, X0, P0, ts[:20], us[:20], zs[:20]).smoothed
+    assert tree_allclose(sm.x[:20], head.x) and tree_allclose(sm.P_diag[:20], head.P_diag)
+
+
+def test_vmap_over_records_equals_a_loop():
+    model = nilpotent()
+    data = [records(T=20, seed=s) for s in range(3)]
+    zs = np.stack([d[2] for d in data])
+    ts, us = data[0][0], data[0][1]
+    batch = jax.vmap(lambda z: smooth(model, X0, P0, ts, us, z).smoothed.x)(zs)
+    for i in range(3):
+        assert tree_allclose(batch[i], smooth(model, X0, P0, ts, us, zs[i]).smoothed.x)
+
+
+def test_gradient_through_the_smoother_matches_finite_differences():
+    ts, us, zs = records(T=25, missing_rows=0.2)
+    model = nilpotent()
+
+    def loss(q_scale, r_scale, x0):
+        m = eqx.tree_at(lambda m: (m.Q, m.R), model, (model.Q * q_scale, model.R * r_scale))
+        out = _smooth(m, x0, P0, ts, us, zs, options=FilterOptions(substeps=2))
+        sm = out.smoothed
+        return jnp.sum(sm.x**2) + jnp.sum(sm.outputs_std) + jnp.sum(out.filtered.x[:, 0])
+
+    check_grads(jax.jit(loss), (1.2, 0.8, jnp.asarray(X0)), order=1, modes=["rev"],
+                atol=1e-6, rtol=1e-6)  # fmt: skip
+
+
+# ------------------------------------------------------------------ the ND design model
+
+
+@pytest.fixture(scope="module")
+def nd_record():
+    traj = vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.ThesisManeuver(),
+                       rate=500.0, duration=0.06)  # fmt: skip
+    z = vk.sample_sensors(traj, key=jax.random.key(1))
+    return traj, z
+
+
+@pytest.mark.slow  # compiling the gradient of the ND filter + smoother takes minutes
+def test_gradient_through_the_nd_smoother_matches_finite_differences(nd_record):
+    traj, z = nd_record
+    est = vk.get_estimator("nd_rts")
+    x0, P0 = est.offset_prior(0.3, traj)
+    signals = record_signals(traj, z)
+    options = est.options
+
+    @jax.jit
+    def loss(scale):
+        model = eqx.tree_at(lambda m: m.R, est.model, est.model.R * scale)
+        us, zs = est.filter.select_signals(signals)
+        out = smooth(model, x0, P0, traj.ts, us, zs, options=options).smoothed
+        return jnp.sum(out.outputs[:, 1] ** 2) + jnp.sum(out.outputs_std[:, 0])
+
+    s = 1.3
+    grad = float(jax.grad(loss)(s))
+    # h = 1e-3: smaller steps drown in the rounding of the P0 = 1e6 start.
+    h = 1e-3
+    fd = float((loss(s + h) - loss(s - h)) / (2 * h))
+    assert np.isfinite(grad) and abs(grad - fd) <= 1e-5 * abs(fd), (grad, fd)
+
+
+def test_nd_smoother_options_and_estimator_errors(nd_record):
+    traj, z = nd_record
+    est = vk.get_estimator("nd_rts")
+    with pytest.raises(ValueError, match="continuous-discrete"):
+        est.run_record(traj, z, 0.1, continuous=ContinuousOptions())
+    with pytest.raises(ValueError, match="chunk_size"):
+        smooth(est.model, *est.offset_prior(0.1, traj), traj.ts,
+               *est.select_signals(record_signals(traj, z)), chunk_size=0)  # fmt: skip
+    changed = est.replace(name="x_rts", options=dataclasses.replace(est.options, substeps=2))
+    assert changed.name == "x_rts" and changed.filter.options.substeps == 2
+    assert changed.filter.name == "nd"
+
+
+# ------------------------------------------------------------------ logs (vke estimate --smooth)
+
+
+def test_log_smoothing_in_chunks_equals_the_smoother(nd_record, tmp_path):
+    traj, z = nd_record
+    signals = {k: np.array(v) for k, v in record_signals(traj, z).items()}
+    log = {"t": np.asarray(traj.ts), **signals}
+    log["ay"][7:9] = np.nan  # a gap
+    out = vk.estimate(log, estimator="nd", chunk_size=11, smooth=True, keep_filtered=True)
+    plain = vk.estimate(log, estimator="nd", chunk_size=11)
+    est = vk.get_estimator("nd")
+    us, zs = est.select_signals(log)
+    ref = est.as_run(smooth(est.model, out.x0, out.P0, log["t"], us, zs,
+                            options=est.options).smoothed)  # fmt: skip
+    for i, name in enumerate(vk.ESTIMATE_NAMES):
+        assert tree_allclose(out.column(name), ref.estimate[:, i], 1e-8, 1e-10), name
+        assert tree_allclose(out.column(f"{name}_std"), ref.std[:, i], 1e-8, 1e-10), name
+        assert tree_allclose(out.column(f"{name}_filt"), plain.column(name)), name
+    assert tree_allclose(out.column("lam"), ref.lam, 1e-8, 1e-10)
+    assert tree_allclose(out.column("lam_std_filt"), plain.column("lam_std"))
+    assert out.columns[: len(plain.columns)] == plain.columns
+    # The CSV path writes the same table.
+    path = tmp_path / "log.csv"
+    _write(path, log)
+    # The same chunk length: the compiled programs are reused.
+    info = vk.estimate_csv(str(path), str(tmp_path / "est.csv"), estimator="nd_rts",
+                           chunk_size=11)  # fmt: skip
+    written = np.genfromtxt(tmp_path / "est.csv", delimiter=",", names=True)
+    assert info.columns == plain.columns
+    assert tree_allclose(written["vy"], out.column("vy"), 1e-8, 1e-10)
+    with pytest.raises(ValueError, match="needs smooth=True"):
+        vk.estimate(log, estimator="nd", keep_filtered=True)
+    with pytest.raises(ValueError, match="no filter to smooth"):
+        vk.estimate(log, estimator="kinematic", smooth=True)
+
+
+def _write(path, cols):
+    names = list(cols)
+    np.savetxt(path, np.column_stack([cols[n] for n in names]), delimiter=",",
+               header=",".join(names), comments="")  # fmt: skip
+
+
+# ------------------------------------------------------------------ reproduction
+
+
+def test_smoothed_estimators_beat_their_filters_in_a_small_reproduction():
+    from vke_jax.workflows.reproduction import reproduce, summarize
+
+    rep = reproduce(estimators=("nd", "nd_rts"), seeds=2, offsets=(0.3,), rate=500.0,
+                    duration=1.2)  # fmt: skip
+    rows = {r["estimator"]: r for r in summarize(rep, (0.5, 1.2))}
+    assert rows["nd"]["diverged"] == rows["nd_rts"]["diverged"] == 0
+    for q in ("vx", "vy", "Fxf", "Fyf", "Fxr", "Fyr"):
+        assert rows["nd_rts"]["rmse"][q] < rows["nd"]["rmse"][q], q

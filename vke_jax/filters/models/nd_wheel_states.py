@@ -1,0 +1,156 @@
+"""The ND design model with the wheel speeds as states (errors in variables, 10 states).
+
+The thesis' ND model (`nonlinear_deterministic`) takes the measured wheel speeds as exact
+inputs. Its tire forces are then functions of the wheel-speed noise, and the same noisy
+sample enters the update at sample k (through D Sigma_u D^T in S) and the prediction from
+k to k+1 (held): the prediction and measurement noises are correlated and the update
+ignores it, so the reported covariance is many times too small (docs/model.md, "Honest
+uncertainty"). Here the true wheel speeds are states, measured with their sensor noise:
+every noise source is in P, the forces' std is exact to first order, and the accelerometers
+refine the wheel speeds (the force they measure pins the slip).
+
+State x = [vx, vy, r, z_s, z_s_dot, theta, theta_dot, omega_f, omega_r, lam] in
+[m/s, m/s, rad/s, m, m/s, rad, rad/s, rad/s, rad/s, -]; input u = [delta] (no brake torque);
+measurements [omega_f, omega_r, r, ax, ay] (the order of a log's columns). The first eight
+states follow the ND model's physics (`nd_dynamics`). The ND filter has no brake torque, so
+the wheels follow the car: omega_dot = vx_dot / Rw, and the wheel slip's changes (a brake
+applied or released) are the process noise on omega_f, omega_r.
+"""
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..._checks import as_covariance, as_noise_density
+from ..._types import Array, Float, ScalarLike
+from ...vehicle.body import planar_accelerations
+from ...vehicle.params import DEFAULT_R0, BurckhardtParams, VehicleParams
+from ...vehicle.tire import TireParams
+from ..ekf import AbstractDesignModel
+from .nonlinear_deterministic import (
+    ND_OUTPUT_NAMES,
+    nd_dynamics,
+    nd_is_plausible,
+    nd_state_bounds,
+    nd_terms,
+)
+
+WHEEL_STATE_NAMES = (
+    "vx", "vy", "r", "z_s", "z_s_dot", "theta", "theta_dot", "omega_f", "omega_r", "lam",
+)  # fmt: skip
+WHEEL_MEASUREMENT_NAMES = ("omega_f", "omega_r", "r", "ax", "ay")
+# Rows of the 5-sensor vector [r, omega_f, omega_r, ax, ay] in the measurement order above.
+_SENSOR_ROWS = (1, 2, 0, 3, 4)
+_BODY = slice(0, 7)
+_WHEELS = slice(7, 9)
+
+
+class NDWheelStateModel(AbstractDesignModel):
+    """The ND model with the wheel speeds as states measured with their noise (10 states).
+
+    Attributes:
+        vehicle, tire: the parameters the filter believes (default: the true ones).
+        Q: (10, 10) process-noise spectral density, in the state order above.
+        R: (5, 5) per-sample covariance of [omega_f, omega_r, r, ax, ay] (default the
+            thesis' sensor noise, `DEFAULT_R0`).
+
+    Args:
+        Q: (10, 10), (10,) diagonal or a scalar; default 0 except the shortcuts below.
+        q_velocity: white-noise intensity on vx and vy [(m/s)^2/s] (model error of the body
+            equations: the tire curve, the load transfer).
+        q_yaw_rate: on r [(rad/s)^2/s].
+        q_wheel: on omega_f and omega_r [(rad/s)^2/s] (the slip changes the car's
+            acceleration does not explain).
+        q_lambda: random-walk intensity of lambda [1/s].
+
+    Example:
+        >>> model = NDWheelStateModel(q_wheel=30.0, q_lambda=0.1)
+        >>> len(model.state_names), model.measurement_names[:2]
+        (10, ('omega_f', 'omega_r'))
+    """
+
+    vehicle: VehicleParams
+    tire: TireParams
+    Q: Float[Array, "10 10"]
+    R: Float[Array, "5 5"]
+
+    def __init__(
+        self,
+        vehicle: VehicleParams | None = None,
+        tire: TireParams | None = None,
+        *,
+        Q=0.0,
+        q_velocity: ScalarLike | None = None,
+        q_yaw_rate: ScalarLike | None = None,
+        q_wheel: ScalarLike | None = None,
+        q_lambda: ScalarLike | None = None,
+        R=tuple(DEFAULT_R0[i] for i in _SENSOR_ROWS),
+    ):
+        self.vehicle = VehicleParams() if vehicle is None else vehicle
+        self.tire = BurckhardtParams() if tire is None else tire
+        Q = as_noise_density(Q, 10)
+        for indices, value in (((0, 1), q_velocity), ((2,), q_yaw_rate), ((7, 8), q_wheel),
+                               ((9,), q_lambda)):  # fmt: skip
+            if value is not None:
+                Q = Q.at[indices, indices].set(value)
+        self.Q = as_covariance(Q, 10, "Q", definite=False)
+        self.R = as_covariance(R, 5, "R")
+
+    @property
+    def state_names(self):
+        return WHEEL_STATE_NAMES
+
+    @property
+    def input_names(self):
+        return ("delta",)
+
+    @property
+    def measurement_names(self):
+        return WHEEL_MEASUREMENT_NAMES
+
+    @property
+    def output_names(self):
+        return ND_OUTPUT_NAMES
+
+    def _nd(self, x, u):
+        """The 8-state ND model's state and input [delta, omega_f, omega_r] at x, u."""
+        return jnp.concatenate([x[_BODY], x[9:]]), jnp.stack([u[0], x[7], x[8]])
+
+    def forces(self, x: Float[Array, " 10"], u: Float[Array, " 1"]) -> tuple:
+        """The tire forces (Fxf, Fyf, Fxr, Fyr) [N] at state x and input u."""
+        return nd_terms(*self._nd(x, u), self.vehicle, self.tire)[2]
+
+    def dynamics(self, x, u):
+        body = nd_dynamics(*self._nd(x, u), self.vehicle, self.tire)
+        wheel = body[0] / self.vehicle.Rw
+        return jnp.concatenate([body[_BODY], jnp.stack([wheel, wheel]), body[7:]])
+
+    def measurement(self, x, u):
+        _, _, _, ax, ay = planar_accelerations(
+            x[0], x[1], x[2], u[0], self.forces(x, u), self.vehicle
+        )
+        return jnp.stack([x[7], x[8], x[2], ax, ay])
+
+    @property
+    def noise_discretisation(self):
+        # vx, with little noise, is coupled to the noisy wheel speeds through the slip: the
+        # Taylor Qd is indefinite there at 200 Hz and below.
+        return "midpoint"
+
+    def process_noise(self):
+        return self.Q
+
+    def measurement_noise(self):
+        return self.R
+
+    def outputs(self, x, u):
+        return jnp.stack([x[0], x[1], x[2], *self.forces(x, u), x[9]])
+
+    def is_plausible(self, x):
+        return nd_is_plausible(self._nd(x, jnp.zeros(1, x.dtype))[0]) & jnp.all(
+            jnp.abs(x[_WHEELS]) < 1e4
+        )
+
+    def state_bounds(self):
+        lo, hi = nd_state_bounds()
+        free = np.full(2, np.inf)
+        return np.concatenate([lo[:7], -free, lo[7:]]), np.concatenate([hi[:7], free, hi[7:]])

@@ -1,0 +1,332 @@
+"""The fixed-interval (Rauch-Tung-Striebel) smoother of the continuous-discrete EKF.
+
+For a record analysed afterwards the best estimate at a sample uses the whole record. The
+extended RTS smoother runs the filter forward (`ekf.run_steps`) and then, backward from the
+last sample, combines each filtered posterior (x_k, P_k) with the smoothed moments of the
+next sample:
+
+    G_k = P_k Phi_k^T P_{k+1|k}^-1,
+    x^s_k = x_k + G_k (x^s_{k+1} - x_{k+1|k}),
+    P^s_k = P_k + G_k (P^s_{k+1} - P_{k+1|k}) G_k^T,
+
+(x_{k+1|k}, P_{k+1|k}) the filter's prediction from sample k to k+1 and Phi_k its transition
+matrix. Both come from `ekf.predict_with_transition` on the stored filtered moments: the
+filter's own discretisation (RK4 mean; Phi the product of the substeps'
+I + A h + (A h)^2/2; Qd with the held measured input's B Sigma_u B^T dt^2), the same
+numbers the filter computed, so on a linear model this is the exact RTS smoother of the
+discrete system the filter runs. What the filter does at a sample (a missing measurement,
+the split start, iterations, the bounds' truncation) is in its posterior, so the backward
+pass needs nothing of it; non-uniform times enter through each interval's dt.
+
+State bounds (`FilterOptions(constrain=True)`): each smoothed (x^s_k, P^s_k) is PDF-truncated
+to the model's bounds (`filters.constraints.truncate`) before the next backward step uses
+it, the same information the filter applies after its updates; the smoothed mean then lies
+inside the bounds and its variance is not larger than the untruncated one.
+
+Outputs and their std are `_innovation.output_moments` of the smoothed moments, exactly as
+the filter reports its own. The innovation, S, log-likelihood and NIS of a smoothed result
+are the filter's (they describe the forward pass's predictions of z).
+
+Divergence: a run that diverged at sample d is smoothed over samples 0 .. d-1 (the fixed
+interval ends there); from d on the smoothed values are the filter's held ones and the
+result says it diverged. The gain is solved in correlation form, with a tiny jitter where
+the predicted covariance is singular to rounding (`_gain`); a backward step whose gain is
+still not finite leaves that sample at its filtered moments and marks the result diverged
+there.
+
+Memory: `smooth(..., chunk_size=L)` runs the forward pass in chunks of L samples keeping
+only the filter state at each chunk's start (the checkpoints), then walks the chunks
+backward, re-running each chunk's forward pass from its checkpoint to get its filtered
+moments and smoothing it; only L full covariances exist at a time. Long logs
+(`workflows.logs`) use the same pieces (`smooth_steps`) from a host loop. Everything is
+`jit`, `vmap` and `grad` friendly.
+"""
+
+import dataclasses
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._linalg import cho_solve_unrolled, cholesky_unrolled, symmetrize
+from .._types import Array, ArrayLike, Bool, Float, Int
+from ._innovation import output_moments
+from .constraints import truncate
+from .ekf import (
+    AbstractDesignModel,
+    FilterOptions,
+    FilterResult,
+    FilterState,
+    _check_run_inputs,
+    init_state,
+    model_bounds,
+    predict_with_transition,
+    run_steps,
+)
+
+
+class SmootherCarry(NamedTuple):
+    """What the backward pass carries from a sample to the one before it.
+
+    Attributes:
+        x: (n,) smoothed mean of the later sample. P: (n, n) its smoothed covariance.
+        t: () that sample's time [s].
+        ok: () whether it is a real, smoothed sample (False after the end of the record,
+            on padding and from a divergence on): the sample before is then left filtered.
+        fail_index: () the first sample whose backward step failed, or `never`.
+    """
+
+    x: Float[Array, " n"]
+    P: Float[Array, "n n"]
+    t: Float[Array, ""]
+    ok: Bool[Array, ""]
+    fail_index: Int[Array, ""]
+
+
+def end_carry(n: int, *, never: int) -> SmootherCarry:
+    """The carry after the last sample of a record: nothing later to smooth with.
+
+    Args:
+        n: number of states. never: the `fail_index` of a backward pass that does not fail
+            (e.g. the number of samples T).
+    """
+    return SmootherCarry(jnp.zeros(n), jnp.eye(n), jnp.zeros(()), jnp.array(False),
+                         jnp.array(never, jnp.int32))  # fmt: skip
+
+
+class SmootherResult(eqx.Module):
+    """The smoothed and the filtered estimates of one record.
+
+    Attributes:
+        smoothed: a `FilterResult` with the smoothed x, P_diag, P (full only with
+            `FilterOptions(full_covariance=True)`), outputs and outputs_std; its innovation
+            terms are the filter's; `diverged` / `diverged_index` also flag a failed
+            backward step.
+        filtered: the filter's own `FilterResult` (P full only with `full_covariance`).
+    """
+
+    smoothed: FilterResult
+    filtered: FilterResult
+
+
+# Relative jitter of the predicted correlation matrix where its Cholesky factor fails.
+_JITTER = 1e-9
+
+
+def _gain(P, P_pred, Phi):
+    """The smoother gain G = P Phi^T P_pred^-1 = (P_pred^-1 Phi P)^T (P, P_pred symmetric).
+
+    Solved in correlation form, P_pred = D C D with D = sqrt(diag P_pred): the ND filter's
+    variances span twenty orders of magnitude (a P0 of 1e6 beside a bound-squeezed lambda),
+    which C does not. Where C's Cholesky factor still fails (a direction without process
+    noise whose variance the filter has squeezed to rounding), C + `_JITTER` I is factored
+    instead: a slightly shorter gain along that direction only. The failed factor selects
+    but does not enter the result, so gradients stay finite.
+    """
+    d = jnp.sqrt(jnp.maximum(jnp.diagonal(P_pred), jnp.finfo(P_pred.dtype).tiny))
+    C = P_pred / (d[:, None] * d[None, :])
+    plain = jnp.all(jnp.isfinite(cholesky_unrolled(C)))
+    eye = jnp.eye(C.shape[0], dtype=C.dtype)
+    chol = cholesky_unrolled(jnp.where(plain, C, C + _JITTER * eye))
+    return (cho_solve_unrolled(chol, (Phi @ P) / d[:, None]) / d[:, None]).T
+
+
+def _backward(model, options, bounds, carry, ts, us, x_f, P_f, ok, index):
+    """The RTS backward pass over one segment of filtered moments, from its end."""
+
+    def body(carry, inp):
+        t, u, x, P, ok_k, k = inp
+        # Nothing later to smooth with: predict over dt = 0, so that the discarded branch
+        # stays finite (a NaN there would poison the gradient through `where`).
+        dt = jnp.where(carry.ok, carry.t - t, 0.0)
+        x_pred, P_pred, Phi = predict_with_transition(model, x, P, u, dt, substeps=options.substeps)
+        G = _gain(P, P_pred, Phi)
+        finite = jnp.all(jnp.isfinite(G))
+        G = jnp.where(finite, G, 0.0)
+        x_s = x + G @ (carry.x - x_pred)
+        P_s = symmetrize(P + G @ (carry.P - P_pred) @ G.T)
+        if bounds is not None:
+            x_s, P_s = truncate(x_s, P_s, *bounds)
+        use = carry.ok & ok_k
+        failed = use & ~finite
+        use = use & finite
+        x_s = jnp.where(use, x_s, x)
+        P_s = jnp.where(use, P_s, P)
+        y, y_std = output_moments(model, x_s, P_s, u)
+        fail = jnp.where(failed, jnp.minimum(carry.fail_index, k), carry.fail_index)
+        new = SmootherCarry(x_s, P_s, t, ok_k, fail)
+        emitted = (x_s, jnp.diagonal(P_s), P_s if options.full_covariance else None, y, y_std)
+        return new, emitted
+
+    body = jax.checkpoint(body) if options.checkpoint else body
+    return jax.lax.scan(body, carry, (ts, us, x_f, P_f, ok, index), reverse=True)
+
+
+def smooth_steps(
+    model: AbstractDesignModel,
+    state: FilterState,
+    ts: Float[ArrayLike, " T"],
+    us: Float[ArrayLike, "T p"],
+    zs: Float[ArrayLike, "T m"],
+    *,
+    carry: SmootherCarry | None = None,
+    options: FilterOptions | None = None,
+    valid: Bool[ArrayLike, " T"] | None = None,
+    offset: Int[ArrayLike, ""] = 0,
+    diverged_index: Int[ArrayLike, ""] | None = None,
+) -> tuple[SmootherCarry, FilterResult, FilterResult]:
+    """Filter one segment of a record from its checkpoint, then smooth it backward; no checks.
+
+    Args:
+        model, options: as `ekf.run_steps`. state: the filter state before ts[0] (the
+            segment's checkpoint). ts, us, zs, valid: the segment's samples (as
+            `ekf.run_steps`; invalid samples are padding and are not smoothed).
+        carry: the smoothed moments of the sample after the segment (the carry returned by
+            the next segment's call); None: the segment ends the record.
+        offset: index of ts[0] in the whole record. diverged_index: the whole run's
+            `diverged_index` (from its forward pass); samples from it on are not smoothed.
+            None: this segment's own (the segment is the whole record).
+
+    Returns:
+        (the carry for the segment before, the smoothed and the filtered `FilterResult` of
+        the segment; the filtered one has P full only with `options.full_covariance`).
+    """
+    options = FilterOptions() if options is None else options
+    bounds = model_bounds(model, options)
+    ts = jnp.asarray(ts, float)
+    us = jnp.asarray(us, float)
+    T, n = ts.shape[0], state.x.shape[0]
+    full = dataclasses.replace(options, full_covariance=True)
+    final, filtered = run_steps(model, state, ts, us, zs, options=full, valid=valid)
+    d = final.diverged_index if diverged_index is None else jnp.asarray(diverged_index)
+    index = jnp.asarray(offset, jnp.int32) + jnp.arange(T, dtype=jnp.int32)
+    ok = index < d
+    if valid is not None:
+        ok = ok & jnp.asarray(valid, bool)
+    if carry is None:
+        carry = end_carry(n, never=T)
+    carry, (x, P_diag, P, y, y_std) = _backward(
+        model, options, bounds, carry, ts, us, filtered.x, filtered.P, ok, index
+    )
+    fail = carry.fail_index < jnp.asarray(offset, jnp.int32) + T  # failed in this segment
+    smoothed = dataclasses.replace(
+        filtered, x=x, P_diag=P_diag, P=P, outputs=y, outputs_std=y_std,
+        diverged=filtered.diverged | fail,
+        diverged_index=jnp.minimum(filtered.diverged_index, carry.fail_index),
+    )  # fmt: skip
+    if not options.full_covariance:
+        filtered = dataclasses.replace(filtered, P=None)
+    return carry, smoothed, filtered
+
+
+def smooth(
+    model: AbstractDesignModel,
+    x0: Float[ArrayLike, " n"],
+    P0: Float[ArrayLike, "n n"],
+    ts: Float[ArrayLike, " T"],
+    us: Float[ArrayLike, "T p"],
+    zs: Float[ArrayLike, "T m"],
+    *,
+    options: FilterOptions | None = None,
+    chunk_size: int | None = None,
+) -> SmootherResult:
+    """Run the continuous-discrete EKF over a record and smooth it (extended RTS).
+
+    The arguments are those of `ekf.run_filter` (the same checks, the same filter); see the
+    module docstring for what the smoother does with missing data, bounds and divergence.
+    Batch with `jax.vmap`; differentiate with `jax.grad`.
+
+    Args:
+        model: the design model.
+        x0: (n,) prior mean at ts[0]. P0: (n, n) prior covariance, positive definite.
+        ts: (T,) strictly increasing sample times [s] (need not be uniform).
+        us: (T, p) inputs at the sample times. zs: (T, m) measurements (NaN = missing).
+        options: the filter's settings (default `FilterOptions()`); `full_covariance` also
+            returns the smoothed and filtered P at every sample (T, n, n).
+        chunk_size: None: one forward and one backward pass (T full covariances in memory).
+            L: the checkpointed form, about L covariances in memory at a time for one more
+            forward pass (the record is padded to a multiple of L).
+
+    Returns:
+        A `SmootherResult` (smoothed, filtered).
+
+    Example:
+        >>> import jax
+        >>> import vke_jax as vk
+        >>> traj = vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.ThesisManeuver(),
+        ...                    rate=100.0, duration=0.5)
+        >>> z = vk.sample_sensors(traj, key=jax.random.key(0))
+        >>> model = vk.LinearStochasticModel()
+        >>> us, zs = model.signals(traj.inputs[:, 0], traj.inputs[:, 1], z)
+        >>> x0, P0 = vk.ls_initial_state(0.1)
+        >>> out = smooth(model, x0, P0, traj.ts, us, zs)
+        >>> out.smoothed.x.shape, bool(out.smoothed.diverged)
+        ((51, 17), False)
+    """
+    options = FilterOptions() if options is None else options
+    _check_run_inputs(model, x0, P0, ts, us, zs)
+    model_bounds(model, options)
+    if chunk_size is not None and not (isinstance(chunk_size, int) and chunk_size >= 1):
+        raise ValueError(f"chunk_size must be None or an int >= 1, got {chunk_size!r}.")
+    T = np.shape(ts)[0]
+    ts = jnp.asarray(ts, float)
+    us = jnp.asarray(us, float)
+    zs = jnp.asarray(zs, float)
+    state = init_state(x0, P0, ts[0], us[0], never=T)
+    if chunk_size is None or chunk_size >= T:
+        _, smoothed, filtered = smooth_steps(model, state, ts, us, zs, options=options)
+        return SmootherResult(smoothed, filtered)
+    return _smooth_chunked(model, state, ts, us, zs, options, chunk_size)
+
+
+def _smooth_chunked(model, state, ts, us, zs, options, L):
+    T = ts.shape[0]
+    C = -(-T // L)
+    pad = C * L - T
+
+    def padded(a, fill):
+        tail = jnp.broadcast_to(fill, (pad, *a.shape[1:])).astype(a.dtype)
+        return jnp.concatenate([a, tail]).reshape(C, L, *a.shape[1:])
+
+    # Padding: the last time (dt = 0) and input, no measurement; marked invalid.
+    chunks = (padded(ts, ts[-1]), padded(us, us[-1]), padded(zs, jnp.nan),
+              padded(jnp.ones(T, bool), False))  # fmt: skip
+    no_outputs = dataclasses.replace(options, full_covariance=False)
+
+    def forward(state, chunk):
+        t, u, z, ok = chunk
+        new, _ = run_steps(model, state, t, u, z, options=no_outputs, valid=ok)
+        return new, state
+
+    final, checkpoints = jax.lax.scan(forward, state, chunks)
+
+    def backward(carry, inp):
+        start, chunk, c = inp
+        t, u, z, ok = chunk
+        carry, smoothed, filtered = smooth_steps(
+            model, start, t, u, z, carry=carry, options=options, valid=ok, offset=c * L,
+            diverged_index=final.diverged_index,
+        )  # fmt: skip
+        return carry, (smoothed, filtered)
+
+    carry = end_carry(state.x.shape[0], never=T)
+    index = jnp.arange(C, dtype=jnp.int32)
+    carry, (smoothed, filtered) = jax.lax.scan(
+        backward, carry, (checkpoints, chunks, index), reverse=True
+    )
+
+    def joined(result: FilterResult, failed) -> FilterResult:
+        per_sample = {f.name: getattr(result, f.name) for f in dataclasses.fields(result)
+                      if f.name not in ("diverged", "diverged_index")}  # fmt: skip
+        per_sample = {k: None if v is None else v.reshape(C * L, *v.shape[2:])[:T]
+                      for k, v in per_sample.items()}  # fmt: skip
+        index = jnp.minimum(final.diverged_index, failed)
+        return FilterResult(**per_sample, diverged=final.diverged | (failed < T),
+                            diverged_index=index)  # fmt: skip
+
+    return SmootherResult(joined(smoothed, carry.fail_index), joined(filtered, T))
+
+
+__all__ = ["SmootherCarry", "SmootherResult", "end_carry", "smooth", "smooth_steps"]
