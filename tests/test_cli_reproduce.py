@@ -75,7 +75,7 @@ def test_summary_md_has_the_claims(no_figures):
 def continuous(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce_continuous")
     args = [*ARGS, "--out", str(out), "--no-figures", "--mode", "continuous",
-            "--max-steps", "10000"]  # fmt: skip
+            "--max-steps", "20000"]  # fmt: skip
     assert main(args) == 0
     with open(out / "summary.json") as handle:
         return json.load(handle), (out / "summary.md").read_text()
@@ -87,7 +87,7 @@ def test_continuous_mode_summary_json(continuous):
     assert {"results", "results_full", "results_continuous_discrete", "step_statistics",
             "thesis_table3", "solver"} <= set(summary)  # fmt: skip
     assert summary["solver"] == {"solver": "Dopri5", "rtol": 8e-4, "atol": 8e-4,
-                                 "form": "information", "max_steps": 10000}  # fmt: skip
+                                 "form": "information", "max_steps": 20000}  # fmt: skip
     pairs = [(name, e) for name in ESTIMATORS for e in (0.1, 1.0)]
     assert [(r["estimator"], r["e"]) for r in summary["results"]] == pairs
     assert [(r["estimator"], r["e"]) for r in summary["results_continuous_discrete"]] == pairs

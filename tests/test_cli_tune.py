@@ -13,9 +13,12 @@ from vke_jax.io import load_filter_params
 @pytest.fixture(scope="module")
 def tuned_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("tune")
+    car = out.parent / "thesis_car.toml"  # the thesis' car, written out: --vehicle
+    car.write_text("m = 1301.0\nRw = 0.33\n")
     code = main(["tune", "--filter", "ls", "--tune", "q,r", "--loss", "rmse", "--rate", "100",
                  "--train-seeds", "2", "--test-seeds", "2", "--steps", "3", "--lr", "0.2",
-                 "--scales", "vy=0.05", "--out", str(out), "--no-progress"])  # fmt: skip
+                 "--scales", "vy=0.05", "--out", str(out), "--no-progress",
+                 "--vehicle", str(car)])  # fmt: skip
     assert code == 0
     return out
 
@@ -26,6 +29,7 @@ def test_writes_params_report_and_figure(tuned_dir):
         assert key in report
     assert set(report["train"]) == {"before", "after"} == set(report["test"])
     assert report["steps"] == 3 and report["loss"] == "rmse"
+    assert report["vehicle"]["vehicle"]["m"] == 1301.0  # the --vehicle record
     assert report["scales"]["vy"] == 0.05 and report["scales"]["vx"] == 0.1
     assert report["train"]["after"] < report["train"]["before"]
     assert set(report["rmse_test_after"]) == {"vx", "vy", "r", "Fxf", "Fyf", "Fxr", "Fyr"}
@@ -108,10 +112,14 @@ def test_rmse_table_lists_every_label_and_quantity():
 def test_nll_settings_defaults_and_overrides():
     from vke_jax.workflows.tuning import nll_settings
 
-    nd = nll_settings("nd", "nll", None, None, 1000.0)
+    # The ND filter with wheel-speed inputs gets the robust NLL; the default nd, whose wheel
+    # speeds are states measured with their noise, the plain Gaussian one.
+    nd = nll_settings("nd_inputs", "nll", None, None, 1000.0)
     assert nd == {"dof": 5.0, "wheel_speed_smoothing_s": 0.036, "wheel_speed_smoothing": 37}
-    raw = nll_settings("nd", "nll", np.inf, 0.0, 250.0)  # --nll-dof gaussian, raw speeds
+    raw = nll_settings("nd_inputs", "nll", np.inf, 0.0, 250.0)  # --nll-dof gaussian, raw
     assert raw["dof"] is None and raw["wheel_speed_smoothing"] == 1
+    states = nll_settings("nd", "nll", None, None, 1000.0)
+    assert states["dof"] is None and states["wheel_speed_smoothing"] == 1
     ls = nll_settings("ls", "nll", None, None, 250.0)
     assert ls["dof"] is None and ls["wheel_speed_smoothing"] == 1
     assert nll_settings("ls", "rmse", None, None, 250.0)["dof"] is None
@@ -135,7 +143,7 @@ def test_bad_nll_flags_are_named(tmp_path, capsys, flag, value, message):
     assert message in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name", ["nd_static", "nd_thesis", "nd", "ls"])
+@pytest.mark.parametrize("name", ["nd_static", "nd_thesis", "nd", "nd_inputs", "ls"])
 def test_params_round_trip_for_every_registered_filter(tmp_path, name):
     import equinox as eqx
 
@@ -151,7 +159,9 @@ def test_params_round_trip_for_every_registered_filter(tmp_path, name):
     path = str(tmp_path / "params.json")
     save_filter_params(path, get_estimator(name), model)
     data = json.loads(open(path).read())
-    keys = ["filter", "Q", "R"] + (["tire", "wheel_speed_noise"] if name != "ls" else [])
+    inputs = hasattr(model, "wheel_speed_noise")  # wheel speeds as inputs (not nd's states)
+    keys = ["filter", "Q", "R"] + (["tire"] if name != "ls" else []) + (
+        ["wheel_speed_noise"] if inputs else [])  # fmt: skip
     assert list(data) == keys and data["filter"] == name
     kind, loaded = load_filter_params(path)
     assert kind == name and type(loaded) is type(model)
@@ -159,6 +169,7 @@ def test_params_round_trip_for_every_registered_filter(tmp_path, name):
     np.testing.assert_array_equal(np.asarray(loaded.R), np.asarray(model.R))
     if hasattr(model, "tire"):
         assert float(loaded.tire.c2) == 21.5 and float(loaded.tire.c1) == 1.0
+    if inputs:
         noise = model.wheel_speed_noise
         assert (loaded.wheel_speed_noise is None) == (noise is None)
         if noise is not None:

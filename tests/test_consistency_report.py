@@ -20,13 +20,16 @@ from vke_jax.workflows.report import consistency_table, summary_dict, summary_ma
 from vke_jax.workflows.reproduction import consistency_summary, reproduce
 
 RATE, DURATION = 100.0, 1.5
-ESTIMATORS = ("kinematic", "ls_tuned", "nd_static")
+# The reproduction at the thesis' 1 kHz, the rate the default ND's noise is tuned at (at
+# 100 Hz its vx is under-covered on some seeds: docs/model.md, "Honest uncertainty").
+REP_RATE = 1000.0
+ESTIMATORS = ("kinematic", "ls_tuned", "nd_static", "nd")
 FORCES = ("Fxf", "Fyf", "Fxr", "Fyr")
 
 
 @pytest.fixture(scope="module")
 def rep():
-    return reproduce(estimators=ESTIMATORS, seeds=2, offsets=(0.1, 0.5), rate=RATE,
+    return reproduce(estimators=ESTIMATORS, seeds=2, offsets=(0.1, 0.5), rate=REP_RATE,
                      duration=DURATION)  # fmt: skip
 
 
@@ -94,8 +97,18 @@ def test_reproduce_consistency_is_computed_from_the_runs(rep):
     assert np.isfinite(np.asarray(ls.estimate[..., :2])).all()
 
 
+def test_the_default_nd_covers_its_errors(rep):
+    # 4 runs (2 seeds x 2 offsets), 1.5 s at 1 kHz: the default ND's +-3 std covers >= 90% of its
+    # errors (the earlier default, nd_inputs, covered 23-38% of vx, vy, r), mean z^2 <= 3.
+    by = {(r["estimator"], r["e"]): r["quantities"] for r in consistency_summary(rep)}
+    for e in (0.1, 0.5):
+        for name in ("vx", "vy", "r", "lam", *FORCES):
+            q = by[("nd", e)][name]
+            assert q["cover3"] >= 0.9 and q["msz"] <= 3.0, (e, name, q)
+
+
 def test_reproduce_summary_json_and_md(rep):
-    summary = summary_dict(rep, rate_hz=RATE, seeds=2)
+    summary = summary_dict(rep, rate_hz=REP_RATE, seeds=2)
     assert summary["consistency"] == consistency_summary(rep)
     for row in summary["consistency"]:
         assert {"estimator", "e", "quantities", "diverged", "runs"} <= set(row)

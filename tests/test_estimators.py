@@ -108,7 +108,7 @@ def test_user_estimator_on_a_log(registered, record):
            **{n: np.asarray(z[:, i]) for i, n in enumerate(vk.SENSOR_NAMES)}}  # fmt: skip
     out = estimate(log, estimator=registered, chunk_size=150)
     assert out.diverged_row is None
-    assert out.columns[-2:] == ("lam", "lam_std")
+    assert out.columns[-3:] == ("lam", "lam_std", "fit_ok")
     assert np.all(np.isfinite(out.column("vx"))) and np.all(out.column("lam_std") > 0)
     by_name = estimate(log, filter="nd_slow_lambda", chunk_size=150)
     np.testing.assert_array_equal(by_name.table, out.table)

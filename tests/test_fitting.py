@@ -200,7 +200,9 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="the LS filter measures them"):
         make_loss("nll", "ls", wheel_speed_smoothing=9)
     with pytest.raises(ValueError, match="odd positive"):
-        make_loss("nll", "nd", wheel_speed_smoothing=8)
+        make_loss("nll", "nd_inputs", wheel_speed_smoothing=8)
+    with pytest.raises(ValueError, match="the ND filter measures them"):
+        make_loss("nll", "nd", wheel_speed_smoothing=9)  # nd: wheel speeds are states
 
 
 def test_student_t_nll_limits():
@@ -343,12 +345,13 @@ def test_presets_follow_the_model_not_the_name():
 
     nd = preset_trainables("nd", ["lambda-noise"])
     static = preset_trainables(vk.get_estimator("nd_static"), ["burckhardt", "lambda-noise"])
-    assert nd[0].index == (7, 7)
+    assert nd[0].index == (9, 9)  # lambda is state 9 of the wheel-speed-state model
+    assert preset_trainables("nd_inputs", ["lambda-noise"])[0].index == (7, 7)
     assert [t.name for t in static] == ["c2", "c3", "q_lambda"] and static[2].index == (3, 3)
     model = initial_model("nd_static", ("lambda-noise",), {"q_lambda": 1e-4, "c2": 20.0})
     assert float(model.Q[3, 3]) == 1e-4 and float(model.tire.c2) == 20.0
     # "q" on a model with zero diagonal entries: raised to 1e-8 for the log-parametrisation.
-    q_start = initial_model("nd", ("q",), {})
+    q_start = initial_model("nd_inputs", ("q",), {})
     assert float(jnp.min(jnp.diagonal(q_start.Q))) == 1e-8
     with pytest.raises(ValueError, match="needs the ND filter"):
         preset_trainables("ls", ["lambda-noise"])

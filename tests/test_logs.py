@@ -210,10 +210,15 @@ def test_divergence_is_nan_from_the_first_diverged_row_across_chunks(tmp_path):
 def test_columns_and_initial_state():
     assert required_columns("nd") == ("t", "delta", "omega_f", "omega_r", "r", "ax", "ay")
     assert required_columns("ls")[-1] == "ay" and "Tb" in required_columns("ls")
-    assert output_columns("nd")[-2:] == ("lam", "lam_std")
+    assert output_columns("nd")[-3:] == ("lam", "lam_std", "fit_ok")
     assert len(output_columns("ls")) == 16 and output_columns("ls")[-1] == "fit_ok"
     nd = eqx.tree_at(lambda e: e.model.vehicle.Rw, get_estimator("nd"), 0.3)
     x0, P0 = nd.log_prior({"omega_f": 70.0, "omega_r": 80.0, "r": 0.1})
+    # nd: the wheel speeds are states (7, 8), started at the first row's.
+    np.testing.assert_allclose(x0, [22.5, 0, 0.1, 0, 0, 0, 0, 70.0, 80.0, 1.0])
+    assert P0.shape == (10, 10) and P0[0, 0] == 1.0 and P0[7, 7] == 1.0
+    inputs = eqx.tree_at(lambda e: e.model.vehicle.Rw, get_estimator("nd_inputs"), 0.3)
+    x0, P0 = inputs.log_prior({"omega_f": 70.0, "omega_r": 80.0, "r": 0.1})
     np.testing.assert_allclose(x0, [22.5, 0, 0.1, 0, 0, 0, 0, 1.0])
     assert P0.shape == (8, 8) and P0[0, 0] == 1.0
     ls = get_estimator("ls")

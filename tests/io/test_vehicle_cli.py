@@ -1,4 +1,4 @@
-"""`--vehicle` on `vke simulate` and `vke montecarlo`."""
+"""`--vehicle` on `vke simulate`, `vke montecarlo` and `vke reproduce`."""
 
 import csv
 import json
@@ -55,3 +55,16 @@ def test_montecarlo_records_the_vehicle(tmp_path):
     metrics = json.load(open(out / "metrics.json"))
     assert metrics["vehicle"]["file"] == str(car)
     assert metrics["vehicle"]["vehicle"]["m"] == 1400.0 and metrics["vehicle"]["tire"]["c1"] == 1.1
+
+
+def test_reproduce_runs_and_records_the_vehicle(tmp_path, capsys):
+    car = tmp_path / "car.toml"
+    car.write_text("m = 1400.0\nRw = 0.31\n")
+    out = tmp_path / "rep"
+    assert main(["reproduce", "--estimators", "kinematic", "--seeds", "1", "--offsets", "0.5",
+                 "--rate", "100", "--no-figures", "--out", str(out), "--vehicle",
+                 str(car)]) == 0  # fmt: skip
+    summary = json.load(open(out / "summary.json"))
+    assert summary["vehicle"]["file"] == str(car)
+    assert summary["vehicle"]["vehicle"]["m"] == 1400.0
+    assert "the car of" in capsys.readouterr().out

@@ -13,6 +13,7 @@ from ..plots.reproduction import reproduction_figures
 from ..workflows.report import summary_dict, summary_markdown
 from ..workflows.reproduction import MODES, THESIS_ESTIMATORS, THESIS_OFFSETS, reproduce, summarize
 from ._args import parse_names, parse_offsets
+from ._log_files import add_vehicle_argument, vehicle_options
 from ._tire import add_tire_arguments, load_tire, tire_label, with_tire
 
 NAME = "reproduce"
@@ -40,6 +41,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--params", help="params.json from `vke tune`: replaces that filter's model")
     add_tire_arguments(p)  # the plant's and every tire design model's (ND) tyre
+    add_vehicle_argument(p)
     p.add_argument("--mode", choices=MODES, default=MODES[0],
                    help="integration of the LS/ND filters: continuous-discrete (default) or "
                    "continuous (the thesis' Kalman-Bucy ODE; also runs the default for a "
@@ -84,13 +86,17 @@ def run(args: argparse.Namespace) -> int:
 
     if args.params:
         estimators = with_params(estimators, args.params, say)
-    tire = load_tire(args)
-    if tire is not None:
+    vehicle, tire, estimators, vehicle_record = vehicle_options(
+        args, estimators, tire_of=lambda v: load_tire(args, v)
+    )
+    if getattr(args, "tire", None) is not None:
         estimators = with_tire(estimators, tire)
         say(f"plant and tire design models: {tire_label(args)}")
+    if vehicle_record is not None:
+        say(f"plant and design models: the car of {args.vehicle}")
     continuous, solver, discrete = None, None, None
     common = {"estimators": estimators, "seeds": args.seeds, "offsets": args.offsets,
-              "rate": args.rate, "progress": say, "tire": tire}  # fmt: skip
+              "rate": args.rate, "progress": say, "tire": tire, "vehicle": vehicle}  # fmt: skip
     if args.mode == "continuous":
         continuous = ContinuousOptions(rtol=args.rtol, atol=args.atol, form=args.form,
                                        max_steps=args.max_steps)  # fmt: skip
@@ -101,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
     say("computing error tables")
     summary = summary_dict(rep, rate_hz=args.rate, seeds=args.seeds, discrete_rows=discrete,
                            solver=solver)  # fmt: skip
+    if vehicle_record is not None:  # --vehicle: the car the plant and the filters ran with
+        summary["vehicle"] = vehicle_record
     for line in (f for row in summary.get("step_statistics", ()) for f in row["failures"]):
         say(f"solve failed: {line}")
     figures = {}

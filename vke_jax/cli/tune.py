@@ -13,6 +13,7 @@ from ..plots.tuning import plot_history
 from ..workflows.tuning import INIT_KEYS, TUNE_TARGETS, run_tuning
 from ..workflows.tuning.presets import DEFAULT_TIRE_KEYS
 from ._args import parse_names
+from ._log_files import add_vehicle_argument, vehicle_options
 from ._tire import load_tire
 
 NAME = "tune"
@@ -62,6 +63,7 @@ def add_parser(subparsers) -> None:
                    help="a Magic Formula 6.1/6.2 tyre (.tir) for the simulated plant and the "
                    "filter's design model; with --tune tire its coefficients are tuned and "
                    "written as tire.tir (instead of params.json)")  # fmt: skip
+    add_vehicle_argument(p)
     p.add_argument("--tire-coefficients", type=parse_names, default=DEFAULT_TIRE_KEYS,
                    metavar="KEYS", help="--tune tire: the .tir coefficients to fit, the rest "
                    f"frozen ({','.join(DEFAULT_TIRE_KEYS)}: what the sensors see)")  # fmt: skip
@@ -163,7 +165,10 @@ def _check(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run `vke tune`."""
     _check(args)
-    tire = load_tire(args)
+    vehicle, vehicle_tire, (estimator,), vehicle_record = vehicle_options(
+        args, (args.filter,), tire_of=lambda v: load_tire(args, v)
+    )
+    tire = load_tire(args, vehicle) if getattr(args, "tire", None) else None
     if tire is not None and set(args.tune) != {"tire"}:
         # params.json holds Burckhardt's c1, c2, c3: a tuned MF model is saved as tire.tir.
         raise ValueError("with --tire, vke tune tunes the tyre only (--tune tire): params.json "
@@ -173,14 +178,17 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--tune tire needs the Magic Formula tyre to start from: --tire FILE.tir.")
     out = ensure_writable_dir(args.out)
     outcome = run_tuning(
-        args.filter, args.tune, loss=args.loss, init=args.init, scales=args.scales,
+        estimator, args.tune, loss=args.loss, init=args.init, scales=args.scales,
         nll_dof=args.nll_dof, smoothing_s=args.smooth_wheel_speeds, gradient=args.gradient,
         train_seeds=args.train_seeds, test_seeds=args.test_seeds, steps=args.steps,
         learning_rate=args.lr, e=args.e, rate=args.rate, duration=args.duration,
         progress=not args.no_progress, log=print, tire=tire,
-        tire_keys=args.tire_coefficients,
+        tire_keys=args.tire_coefficients, vehicle=vehicle,
+        plant_tire=None if tire is not None else vehicle_tire,
     )  # fmt: skip
     result, report = outcome.result, outcome.report
+    if vehicle_record is not None:  # --vehicle: the car the plant and the filter ran with
+        report["vehicle"] = vehicle_record
     # The figure first: a failure drawing it then leaves no params.json without it.
     figure = plot_history(result.history, outcome.trainables)
     written = "tire.tir" if tire is not None else "params.json"

@@ -253,6 +253,7 @@ def smooth(
         A `SmootherResult` (smoothed, filtered).
 
     Example:
+        >>> import equinox as eqx
         >>> import jax
         >>> import vke_jax as vk
         >>> traj = vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.ThesisManeuver(),
@@ -261,7 +262,7 @@ def smooth(
         >>> model = vk.LinearStochasticModel()
         >>> us, zs = model.signals(traj.inputs[:, 0], traj.inputs[:, 1], z)
         >>> x0, P0 = vk.ls_initial_state(0.1)
-        >>> out = smooth(model, x0, P0, traj.ts, us, zs)
+        >>> out = eqx.filter_jit(smooth)(model, x0, P0, traj.ts, us, zs)  # one program
         >>> out.smoothed.x.shape, bool(out.smoothed.diverged)
         ((51, 17), False)
     """

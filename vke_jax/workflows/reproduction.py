@@ -141,6 +141,7 @@ def reproduce(
     continuous: ContinuousOptions | None = None,
     progress: Callable[[str], None] | None = None,
     tire: TireParams | None = None,
+    vehicle: VehicleParams | None = None,
 ) -> Reproduction:
     """Run the thesis manoeuvre and the estimators for every offset and `seeds` seeds.
 
@@ -161,6 +162,8 @@ def reproduce(
         tire: the plant's tire law (default: the thesis' Burckhardt tire), e.g. a
             `MagicFormulaParams`; the estimators' design models keep their own (give them
             the same with `eqx.tree_at(lambda m: m.tire, ...)`).
+        vehicle: the plant's car (default: the thesis' `VehicleParams()`); the estimators'
+            design models keep their own, as with `tire`.
 
     Returns:
         A `Reproduction`.
@@ -186,7 +189,8 @@ def reproduce(
     say = progress or (lambda _: None)
     say(f"simulating the thesis manoeuvre ({duration} s at {rate} Hz)")
     tire = BurckhardtParams() if tire is None else tire
-    traj = simulate(VehicleParams(), tire, ThesisManeuver(), rate=rate,
+    vehicle = VehicleParams() if vehicle is None else vehicle
+    traj = simulate(vehicle, tire, ThesisManeuver(), rate=rate,
                     duration=duration)  # fmt: skip
     e = jnp.asarray(offsets, float)
     keys = jax.vmap(jax.random.key)(jnp.arange(seeds))

@@ -34,7 +34,14 @@ class TuningBatch(eqx.Module):
 
 
 def tuning_batches(
-    n_train: int, n_test: int, e: float, rate: float, duration: float, *, tire=None
+    n_train: int,
+    n_test: int,
+    e: float,
+    rate: float,
+    duration: float,
+    *,
+    tire=None,
+    vehicle: VehicleParams | None = None,
 ) -> tuple[Trajectory, TuningBatch, TuningBatch]:
     """The true run of the thesis manoeuvre and its training / held-out batches.
 
@@ -43,14 +50,15 @@ def tuning_batches(
         e: initial offset of the filters [m/s, m/s, rad/s].
         rate: sensor rate [Hz]. duration: run length [s].
         tire: the plant's tire law (default: the thesis' Burckhardt tire).
+        vehicle: the plant's car (default: the thesis' `VehicleParams()`).
 
     Returns:
         (traj, train, test): the trajectory (T samples) and the two `TuningBatch`es,
         z of shape (n_train, T, 5) and (n_test, T, 5).
     """
     tire = BurckhardtParams() if tire is None else tire
-    traj = simulate(VehicleParams(), tire, ThesisManeuver(), rate=rate,
-                    duration=duration)  # fmt: skip
+    vehicle = VehicleParams() if vehicle is None else vehicle
+    traj = simulate(vehicle, tire, ThesisManeuver(), rate=rate, duration=duration)
 
     def batch(seeds):
         keys = jax.vmap(jax.random.key)(jnp.asarray(seeds))

@@ -130,6 +130,7 @@ def run_tuning(
     tire=None,
     tire_keys: Sequence[str] = DEFAULT_TIRE_KEYS,
     plant_tire=None,
+    vehicle=None,
 ) -> TuningOutcome:
     """Tune an estimator's design model on the simulated thesis manoeuvre (`vke tune`).
 
@@ -153,6 +154,8 @@ def run_tuning(
         tire_keys: the Magic Formula coefficients the "tire" target tunes.
         plant_tire: the simulated plant's tire law when it differs from `tire` (e.g. the
             true tyre, with `tire` a perturbed start); None: `tire`.
+        vehicle: the simulated plant's car (`VehicleParams`; None: the thesis' car); give
+            the estimator's design model the same car (`vke tune --vehicle` does).
 
     Returns:
         A `TuningOutcome`.
@@ -180,7 +183,8 @@ def run_tuning(
     started = time.perf_counter()
     say(f"simulating; {train_seeds} training and {test_seeds} held-out seeds")
     plant_tire = tire if plant_tire is None else plant_tire
-    _, train, test = tuning_batches(train_seeds, test_seeds, e, rate, duration, tire=plant_tire)
+    _, train, test = tuning_batches(train_seeds, test_seeds, e, rate, duration, tire=plant_tire,
+                                    vehicle=vehicle)  # fmt: skip
     loss_fn = make_loss(loss, est, scales=scales, dof=nll["dof"],
                         wheel_speed_smoothing=nll["wheel_speed_smoothing"])  # fmt: skip
     # Arrays traced, other leaves (an int setting of a model) static; Python floats made
