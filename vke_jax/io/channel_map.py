@@ -22,12 +22,12 @@ and later are linearly interpolated onto the first one's times when their time b
 
 import functools
 import math
-import tomllib
 from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import numpy as np
 
+from .files import read_toml
 from .readers import LogFile, require
 
 # The SI unit of each signal the estimators read (`vke_jax.workflows.logs`).
@@ -146,13 +146,7 @@ def load_channel_map(path: str) -> ChannelMap:
     Raises:
         ValueError: a missing or unparsable file, or `parse_channel_map`'s errors.
     """
-    try:
-        with open(path, "rb") as handle:
-            data = tomllib.load(handle)
-    except FileNotFoundError:
-        raise ValueError(f"channel map {path!r} does not exist.") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"channel map {path!r} is not valid TOML: {err}.") from None
+    data = read_toml(path, "channel map")
     return parse_channel_map(data, f"channel map {path!r}")
 
 

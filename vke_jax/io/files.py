@@ -6,6 +6,7 @@ import contextlib
 import os
 import shutil
 import tempfile
+import tomllib
 
 
 def ensure_writable_dir(path: str) -> str:
@@ -127,3 +128,18 @@ def staged_dir(path: str):
                 os.replace(os.path.join(root, name), os.path.join(target, name))
     finally:
         shutil.rmtree(stage, ignore_errors=True)
+
+
+def read_toml(path: str, what: str) -> dict:
+    """The tables of a TOML file; `what` names the file in messages (e.g. "vehicle file").
+
+    Raises:
+        ValueError: a missing or unparsable file, naming it.
+    """
+    try:
+        with open(path, "rb") as handle:
+            return tomllib.load(handle)
+    except FileNotFoundError:
+        raise ValueError(f"{what} {path!r} does not exist.") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{what} {path!r} is not valid TOML: {err}.") from None

@@ -16,10 +16,10 @@ Fields left out keep the defaults (the thesis' car, Table 1 and 2); all values a
 
 import dataclasses
 import difflib
-import tomllib
 from typing import NamedTuple, get_args
 
 from ..vehicle.params import BurckhardtParams, PitchModel, VehicleParams, ZeroSlipRule
+from .files import read_toml
 
 # The static string options and their choices (checked here: under a runtime type checker
 # the classes' Literal annotations would reject a bad one before their own message).
@@ -104,13 +104,7 @@ def load_vehicle(path: str) -> VehicleFile:
     Raises:
         ValueError: a missing or unparsable file, or `parse_vehicle`'s errors.
     """
-    try:
-        with open(path, "rb") as handle:
-            data = tomllib.load(handle)
-    except FileNotFoundError:
-        raise ValueError(f"vehicle file {path!r} does not exist.") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"vehicle file {path!r} is not valid TOML: {err}.") from None
+    data = read_toml(path, "vehicle file")
     return parse_vehicle(data, f"vehicle file {path!r}")._replace(path=str(path))
 
 
