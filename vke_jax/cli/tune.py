@@ -165,10 +165,12 @@ def _check(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run `vke tune`."""
     _check(args)
+    # `tire`: the --tire law (read and checked once, at the file's car) or the vehicle
+    # file's [tire] table; only the first is the filter's tyre to tune.
     vehicle, vehicle_tire, (estimator,), vehicle_record = vehicle_options(
         args, (args.filter,), tire_of=lambda v: load_tire(args, v)
     )
-    tire = load_tire(args, vehicle) if getattr(args, "tire", None) else None
+    tire = vehicle_tire if getattr(args, "tire", None) else None
     if tire is not None and set(args.tune) != {"tire"}:
         # params.json holds Burckhardt's c1, c2, c3: a tuned MF model is saved as tire.tir.
         raise ValueError("with --tire, vke tune tunes the tyre only (--tune tire): params.json "
