@@ -151,3 +151,22 @@ def test_rate_option_makes_a_coarser_grid(mdf_log, record):
 
     ref = estimate(resampled_columns(record, KINEMATIC_INPUTS, grid_every=2), estimator="kinematic")
     np.testing.assert_allclose(table, ref.table, rtol=1e-12, atol=1e-12)
+
+
+def test_smoothing_an_mdf_log_equals_smoothing_the_resampled_si_csv(mdf_log, resampled_csv, nd_runs):
+    outs = [str(mdf_log["dir"] / f"nd_rts_{k}.csv") for k in ("mdf", "resampled")]
+    assert main(["estimate", "--log", mdf_log["path"], "--channels", mdf_log["map"],
+                 "--smooth", "--keep-filtered", "--out", outs[0]]) == 0  # fmt: skip
+    assert main(["estimate", "--log", resampled_csv, "--smooth", "--keep-filtered",
+                 "--out", outs[1]]) == 0  # fmt: skip
+    (h1, a), (h2, b) = _read(outs[0]), _read(outs[1])
+    assert h1 == h2 == list(output_columns("nd", keep_filtered=True))
+    np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-8)
+    # the _filt columns are the filter's run on the same file, the others differ from it
+    filt = nd_runs["mdf"][1]
+    for j, name in enumerate(nd_runs["mdf"][0][1:-1], start=1):
+        np.testing.assert_allclose(a[:, h1.index(name + "_filt")], filt[:, j], rtol=1e-8,
+                                   atol=1e-8, err_msg=name)  # fmt: skip
+    assert np.max(np.abs(a[:, h1.index("vy")] - filt[:, h1.index("vy")])) > 1e-4
+    rec = json.load(open(outs[0].replace(".csv", ".json")))
+    assert rec["smoothed"] is True

@@ -130,7 +130,7 @@ def run_file(args: argparse.Namespace, kind: str, model, vehicle, out: str) -> i
     result, mapped = estimate_log(
         args.log, out, estimator=kind, model=model, channels=args.channels, dbc=args.dbc,
         rate=args.rate, vehicle=vehicle, check_units=not args.no_unit_check,
-        chunk_size=args.chunk,
+        chunk_size=args.chunk, smooth=args.smooth, keep_filtered=args.keep_filtered,
     )  # fmt: skip
     wall = time.perf_counter() - start
     rows = result.table.shape[0]

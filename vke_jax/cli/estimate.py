@@ -89,9 +89,6 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--out must differ from --log (it would overwrite the log).")
     ensure_writable_file(out)
     if _log_files.uses_file_path(args):
-        if args.smooth:
-            raise ValueError("--smooth reads CSV logs (without --channels/--dbc/--rate) for "
-                             "now; export the log to CSV first.")  # fmt: skip
         return _log_files.run_file(args, kind, model, vehicle, out)
     estimator = kind if vehicle is None else _log_files.estimator_with_vehicle(kind, model, vehicle)
     print(f"vke estimate: {kind} filter on {args.log} (needs {', '.join(required_columns(kind))})")

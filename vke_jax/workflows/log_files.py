@@ -20,6 +20,7 @@ from typing import NamedTuple
 import equinox as eqx
 import numpy as np
 
+from ..estimators.smoothed import SmoothedEstimator
 from ..io.align import GAP_FACTOR, Gap, align, check_time_base
 from ..io.channel_map import (
     SIGNAL_UNITS,
@@ -238,6 +239,8 @@ def estimate_log(
     vehicle: VehicleFile | None = None,
     check_units: bool = True,
     chunk_size: int | None = None,
+    smooth: bool = False,
+    keep_filtered: bool = False,
 ) -> tuple[LogEstimate, MappedLog]:
     """Read a log file (`read_log`), run an estimator on it, write the estimates.
 
@@ -251,7 +254,8 @@ def estimate_log(
         estimator: name or object. model: a design model instead of the estimator's.
         vehicle: a `VehicleFile` (`vke_jax.io.vehicle_file.load_vehicle`) for the design
             model and the wheel radius (None: the estimator's own).
-        chunk_size: as `workflows.logs.estimate`.
+        chunk_size, smooth, keep_filtered: as `workflows.logs.estimate` (the RTS smoother
+            over the aligned grid; `<name>_filt` columns with `keep_filtered`).
 
     Returns:
         (the `LogEstimate`, the `MappedLog`).
@@ -262,8 +266,10 @@ def estimate_log(
     mapped = read_log(path, estimator=est, channels=channels, dbc=dbc, rate=rate,
                       check_units=check_units)  # fmt: skip
     result = estimate(mapped.columns, estimator=est, check_units=check_units,
-                      chunk_size=chunk_size, **_start_overrides(est, mapped.columns))  # fmt: skip
+                      chunk_size=chunk_size, smooth=smooth, keep_filtered=keep_filtered,
+                      **_start_overrides(est, mapped.columns))  # fmt: skip
     record = run_record(est, mapped.record, vehicle, result)
+    record["smoothed"] = bool(smooth or isinstance(est, SmoothedEstimator))
     # Both files or neither: staged next to `out`, then moved in.
     with staged_dir(os.path.dirname(os.path.abspath(out))) as stage:
         write_table(os.path.join(stage, os.path.basename(out)), result.columns, result.table)
