@@ -144,14 +144,26 @@ def test_step_statistics_need_continuous_mode(small):
         step_statistics(small)
 
 
-def test_default_nd_starts_from_the_thesis_prior():
-    # The robust start is the bounds, the split and the noise model, not a smaller P0.
+def test_default_nd_starts_from_the_thesis_prior_with_a_physical_suspension_prior():
+    # The thesis' P0 = 1e6 on vx, vy, r, the wheel speeds and lambda; the suspension states
+    # get the variance of a car driving normally (docs/model.md, "Honest uncertainty"), and
+    # the bounds and the split start stay.
+    from vke_jax import BurckhardtParams, ThesisManeuver, VehicleParams, simulate
     from vke_jax.estimators import DEFAULT_ND_OPTIONS, DEFAULT_ND_SUSPENSION_P0
     from vke_jax.filters.models.nonlinear_deterministic import nd_initial_state
 
-    _, P0 = nd_initial_state(0.5, suspension_P0=DEFAULT_ND_SUSPENSION_P0)
-    np.testing.assert_array_equal(np.asarray(P0), 1e6 * np.eye(8))
-    assert DEFAULT_ND_OPTIONS.constrain
+    nd = get_estimator("nd")
+    traj = simulate(VehicleParams(), BurckhardtParams(), ThesisManeuver(), rate=100.0,
+                    duration=0.1)  # fmt: skip
+    _, P0 = nd.offset_prior(0.5, traj)
+    names = nd.model.state_names
+    suspension = [names.index(n) for n in ("z_s", "z_s_dot", "theta", "theta_dot")]
+    expected = np.full(len(names), 1e6)
+    expected[suspension] = DEFAULT_ND_SUSPENSION_P0
+    np.testing.assert_array_equal(np.asarray(P0), np.diag(expected))
+    assert DEFAULT_ND_SUSPENSION_P0 == 1e-3 and DEFAULT_ND_OPTIONS.constrain
+    _, P0 = get_estimator("nd_inputs").offset_prior(0.5, traj)  # the previous default's
+    np.testing.assert_array_equal(np.asarray(P0), np.asarray(nd_initial_state(0.5)[1]))
 
 
 def test_offsets_are_checked_before_any_work():

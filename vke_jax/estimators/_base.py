@@ -350,7 +350,7 @@ class FilterEstimator(AbstractEstimator):
         var_vy: float = LOG_PRIOR_VAR["vy"],
         var_r: float = LOG_PRIOR_VAR["r"],
         var_lam: float = LOG_PRIOR_VAR["lam"],
-        var_suspension: float = LOG_PRIOR_VAR["suspension"],
+        var_suspension: float | None = None,
         var_omega: float = LOG_PRIOR_VAR["omega"],
         var_force: float = LOG_PRIOR_VAR["force"],
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -359,8 +359,8 @@ class FilterEstimator(AbstractEstimator):
         x0: vx = Rw (omega_f + omega_r) / 2, r = the first r (0 if missing), vy = vy0,
         lam = lam0, omega_f and omega_r the first row's, every other state 0. P0 diagonal:
         var_vx, var_vy, var_r, var_lam, var_omega (wheel speeds), var_suspension
-        (z_s, z_s_dot, theta, theta_dot), var_force (every other state: the LS force
-        chains).
+        (z_s, z_s_dot, theta, theta_dot; default the estimator's `suspension_P0`, else
+        `LOG_PRIOR_VAR["suspension"]`), var_force (every other state: the LS force chains).
 
         Args:
             first_row: {signal: value} of the first row (omega_f, omega_r, r).
@@ -386,6 +386,9 @@ class FilterEstimator(AbstractEstimator):
             )
         if {"omega_f", "omega_r"} & set(names) and not (math.isfinite(wf) and math.isfinite(wr)):
             raise ValueError(f"the first row needs both wheel speeds for the {self.name} start.")
+        if var_suspension is None:
+            own = self.suspension_P0
+            var_suspension = LOG_PRIOR_VAR["suspension"] if own is None else float(own)
         mean = {"vx": vx, "vy": vy0, "r": r, "lam": lam0, "omega_f": wf, "omega_r": wr}
         var = {"vx": var_vx, "vy": var_vy, "r": var_r, "lam": var_lam, "omega_f": var_omega,
                "omega_r": var_omega,

@@ -4,7 +4,7 @@ The registered "nd" is the consistent ND filter: the wheel speeds are states mea
 their noise (`NDWheelStateModel`, errors in variables) with the process noise
 `DEFAULT_ND_Q` (docs/model.md, "Honest uncertainty"), and the robust start
 `DEFAULT_ND_OPTIONS` (docs/model.md, "Robust ND start"), from the thesis' x0 and
-P0 = 1e6 I. "nd_inputs" is the previous default: the thesis' 8-state model with the measured
+P0 = 1e6 I with the suspension states' physical prior `DEFAULT_ND_SUSPENSION_P0`. "nd_inputs" is the previous default: the thesis' 8-state model with the measured
 wheel speeds as inputs (`input_nd_model`: their noise in the innovation covariance, a lambda
 random walk `DEFAULT_ND_Q_LAMBDA`), accurate but with a covariance many times too small.
 `THESIS_ND_OPTIONS` with `thesis_nd_model()` is the plain one-update-per-sample EKF that the
@@ -43,9 +43,15 @@ DEFAULT_ND_Q_LAMBDA = 0.01
 DEFAULT_ND_Q = {"vx": 3e-5, "vy": 3e-4, "r": 1e-6, "z_s": 1e-6, "z_s_dot": 1e-4,
                 "theta": 1e-6, "theta_dot": 1e-4, "omega_f": 15.0, "omega_r": 15.0,
                 "lam": 1.0}  # fmt: skip
-# Prior variance of the suspension states (z_s, z_s_dot, theta, theta_dot) in the default ND
-# filter: None is the thesis' 1e6, like every other state (the bounds above do the work).
-DEFAULT_ND_SUSPENSION_P0 = None
+# Prior variance of the suspension states (z_s, z_s_dot, theta, theta_dot) of the default ND
+# filter [m^2, m^2/s^2, rad^2, rad^2/s^2]: a car driving normally (std 3 cm of heave, 1.8 deg
+# of pitch, 3 cm/s and 1.8 deg/s of their rates). With the thesis' 1e6 (only the bounds
+# above to hold them) about 8% of the runs of a manoeuvre that brakes and steers from t = 0
+# start with a pitch oscillation of ~2 rad/s that the filter explains by a wrong vy and
+# lambda, confident at 100x its errors (docs/model.md, "Honest uncertainty").
+DEFAULT_ND_SUSPENSION_P0 = 1e-3
+# The previous default's ("nd_inputs"): the thesis' 1e6, like every other state.
+INPUT_ND_SUSPENSION_P0 = None
 # The continuous-time mode has no discrete update to apply the bounds after, so its ND
 # filter carries them as a prior instead [m^2, m^2/s^2, rad^2, rad^2/s^2] (about the
 # variance of a uniform over the bounds of the rates; wider than that of the positions).
@@ -86,8 +92,9 @@ def thesis_nd_model(**kwargs) -> NonlinearDeterministicModel:
 
 DESCRIPTION = (
     "10-state ND EKF with the wheel speeds as states measured with their noise and a process "
-    "noise tuned for consistency; thesis x0 and P0 = 1e6 I with the robust start: split first "
-    "updates, the suspension states' and lambda's physical bounds applied by PDF truncation; "
+    "noise tuned for consistency; thesis x0 and P0 = 1e6 I (the suspension states: 1e-3, a "
+    "car driving normally) with the robust start: split first updates, the suspension "
+    "states' and lambda's physical bounds applied by PDF truncation; "
     "in continuous mode the bounds become a prior variance of 1 on the suspension states"
 )
 INPUTS_DESCRIPTION = (
@@ -116,6 +123,7 @@ def nd_inputs_estimator() -> FilterEstimator:
     return nd_estimator().replace(
         name="nd_inputs", label="ND EKF (wheel-speed inputs)", color="tab:purple",
         model=input_nd_model(), description=INPUTS_DESCRIPTION,
+        suspension_P0=INPUT_ND_SUSPENSION_P0,
     )  # fmt: skip
 
 
