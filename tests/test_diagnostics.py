@@ -19,9 +19,9 @@ from vke_jax.workflows.logs import estimate, output_columns
 
 RATE = 100.0
 DURATION = 2.0
-# The ND filter with wheel-speed inputs, on which the thresholds were calibrated (the
-# registered "nd" is being reworked: wheel speeds as states).
-ND = "nd_inputs"
+# The default ND filter (wheel speeds as states); the thresholds were calibrated on
+# `nd_inputs` and hold for it (benchmarks/fit_false_alarms.py --estimator nd).
+ND = "nd"
 
 
 @pytest.fixture(scope="module")
@@ -118,6 +118,8 @@ def test_monitor_windows_across_blocks_equal_one_block():
     report = whole.report()
     assert report.worst[0][0] == "ax" and report.span[0] >= t[150]
     assert "no likely cause found" in report.message
+    # On a log the user trusts, the other reading: the filter itself lost track there.
+    assert "if the log is right, the filter lost track of the state in that span" in report.message
 
 
 def test_margins_are_named_constants():

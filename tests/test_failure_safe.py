@@ -240,6 +240,21 @@ def test_non_finite_parameters_are_rejected(tmp_path, capsys):
     assert "c1 must be finite" in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [("nan", "offsets contain NaN or inf; give finite offsets e"),
+     ("inf", "offsets contain NaN or inf; give finite offsets e"),
+     ("30", "offset e = 30 in run 0 puts the filters' initial speed vx0 - e = -5 m/s")],
+)  # fmt: skip
+def test_reproduce_offsets_are_checked_before_work(tmp_path, capsys, value, message):
+    out = tmp_path / "rep"
+    argv = ["reproduce", "--seeds", "1", "--estimators", "ls", "--offsets", value, "--rate",
+            "100", "--no-figures", "--out", str(out)]  # fmt: skip
+    err = _error(capsys, argv)
+    assert message in err
+    assert not out.exists()  # checked before --out is made
+
+
 # ------------------------------------------------------------ class 5: messages
 
 

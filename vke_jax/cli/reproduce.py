@@ -4,14 +4,24 @@ import argparse
 import os
 import time
 
+import numpy as np
+
 from .._constants import WINDOW
 from ..estimators import estimator_names, get_estimator, get_estimators
 from ..filters.continuous import FORMS, ContinuousOptions
 from ..io import atomic_open, ensure_writable_dir, load_filter_params, staged_dir, write_json
 from ..plots import save_figures
 from ..plots.reproduction import reproduction_figures
+from ..workflows.montecarlo.batch import check_offsets_seeds, check_speeds
 from ..workflows.report import summary_dict, summary_markdown
-from ..workflows.reproduction import MODES, THESIS_ESTIMATORS, THESIS_OFFSETS, reproduce, summarize
+from ..workflows.reproduction import (
+    MODES,
+    THESIS_ESTIMATORS,
+    THESIS_OFFSETS,
+    THESIS_VX0,
+    reproduce,
+    summarize,
+)
 from ._args import parse_names, parse_offsets
 from ._log_files import add_vehicle_argument, vehicle_options
 from ._tire import add_tire_arguments, load_tire, tire_label, with_tire
@@ -78,6 +88,9 @@ def run(args: argparse.Namespace) -> int:
     if args.mode == "continuous" and not (args.rtol > 0 and args.atol > 0):
         raise ValueError(f"--rtol and --atol must be > 0, got {args.rtol}, {args.atol}.")
     estimators = get_estimators(args.estimators)
+    # As `reproduce` checks them, but before --out is made: a wrong offset leaves no folder.
+    e, _ = check_offsets_seeds(args.offsets, None)
+    check_speeds(np.full(e.shape, THESIS_VX0), e, estimators)
     out = ensure_writable_dir(args.out)
     start = time.perf_counter()
 

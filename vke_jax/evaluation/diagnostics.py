@@ -73,7 +73,10 @@ MIN_BRAKE_TORQUE = 50.0  # N m: |Tb| above this counts as braking for the sign c
 # correct 100 Hz thesis log (0.5 s windows), a negated brake torque 950x; on sine-with-dwell
 # logs its ay innovations stay ~4000x over the bound (a misfit of the LS model itself).
 # Measured with the ND filter with wheel-speed inputs (`nd_inputs`): correct logs stay
-# below FIT_MARGIN but for 1 in 100 (benchmarks/fit_false_alarms.py).
+# below FIT_MARGIN but for 1 in 100 (benchmarks/fit_false_alarms.py). The default nd (wheel
+# speeds as states): 0 of 100 correct logs flagged, their windowed scores <= 1.0 jointly and
+# <= 1.8 per signal (omega_f while braking); its 3 of 20 flagged before its suspension prior
+# was set were true misfits (state errors ~100 sigma, NEES 10^4), not a calibration issue.
 FIT_MARGINS = ((LinearStochasticModel, 400.0),)
 # A divergence report names the measured entries whose innovation exceeded this [sigma].
 LARGE_INNOVATION = 5.0
@@ -453,7 +456,13 @@ class FitMonitor:
             parts.append(f"the log's data do not look like {label} expects")
         message = "; ".join(parts) + "; likely: " + " ".join(causes) if causes else parts[0]
         if not causes:
-            message += "; no likely cause found: check units, signs and the vehicle parameters."
+            # On a correct log this is the filter itself losing track (as the default nd did
+            # on friction-step/ramp runs with the thesis' suspension prior: state errors
+            # ~100 sigma where the r innovations were 15x over the bound).
+            message += ("; no likely cause found in the data: check units, signs and the "
+                        "vehicle parameters; if the log is right, the filter lost track of the "
+                        "state in that span (e.g. it started in a wrong mode) and its estimates "
+                        "there are not to be trusted.")  # fmt: skip
         return FitReport(False, self.rows, self.misfit, self.span, worst, self.worst_nis,
                          causes, message)  # fmt: skip
 

@@ -86,7 +86,8 @@ def check_offsets_seeds(offsets, seeds) -> tuple[np.ndarray, np.ndarray]:
     if runs == 0:
         raise ValueError("the batch is empty: give at least one offset (one run).")
     if not np.all(np.isfinite(e)):
-        raise ValueError("offsets contain NaN or inf.")
+        raise ValueError("offsets contain NaN or inf; give finite offsets e [m/s, m/s, rad/s], "
+                         "e.g. 0.1,0.5.")  # fmt: skip
     if seeds is None:
         return e, np.arange(runs, dtype=np.int64)
     seed = np.asarray(seeds)
