@@ -4,6 +4,7 @@ import csv
 import pathlib
 
 import numpy as np
+import pytest
 
 from vke_jax.cli import main
 
@@ -58,3 +59,15 @@ def test_estimate_nd_static_with_a_magic_formula_tire_exits_2(tmp_path, capsys):
     code = main(["estimate", "--log", str(log), "--filter", "nd_static", "--tire", TIR])
     assert code == 2
     assert "proportional to the normal load" in capsys.readouterr().err
+
+
+def test_tune_init_takes_a_tir_coefficient_and_names_an_unknown_one(tmp_path, capsys):
+    from vke_jax.cli.tune import _init
+
+    assert _init("PKX1=17.35,PKY1=-12.26,q_lambda=0.1") == {"PKX1": 17.35, "PKY1": -12.26,
+                                                            "q_lambda": 0.1}  # fmt: skip
+    base = ["tune", "--filter", "nd", "--tune", "tire", "--tire", TIR, "--out", str(tmp_path)]
+    with pytest.raises(SystemExit) as exit_info:  # an argparse error
+        main([*base, "--init", "PXX9=1"])
+    assert exit_info.value.code == 2
+    assert "unknown --init key 'PXX9'" in capsys.readouterr().err

@@ -3,6 +3,7 @@
 import pathlib
 
 import equinox as eqx
+import numpy as np
 import pytest
 
 from vke_jax.estimators import get_estimator
@@ -19,12 +20,12 @@ def nd_mf():
     return nd.replace(model=eqx.tree_at(lambda m: m.tire, nd.model, tyre))
 
 
-def test_default_tire_targets_are_the_stiffnesses(nd_mf):
+def test_default_tire_targets_are_the_identifiable_ones(nd_mf):
     trainables = preset_trainables(nd_mf, ("tire",))
-    assert DEFAULT_TIRE_KEYS == ("PKX1", "PKY1")
-    assert [t.name for t in trainables] == ["PKX1", "PKY1"]
-    # PKX1 > 0 is log-parametrised; PKY1 < 0 (ISO-W) is tuned as it is.
-    assert [t.transform for t in trainables] == ["exp", "identity"]
+    assert DEFAULT_TIRE_KEYS == ("PDX1", "PKY1")  # docs/model.md, measured
+    assert [t.name for t in trainables] == ["PDX1", "PKY1"]
+    # PDX1 > 0 is log-parametrised; PKY1 < 0 (ISO-W) as -exp: relative steps for both.
+    assert [t.transform for t in trainables] == ["exp", "neg_exp"]
     assert float(trainables[1].get(nd_mf.model)) == pytest.approx(-15.324)
 
 
@@ -41,3 +42,27 @@ def test_errors_name_the_problem(nd_mf):
         preset_trainables(nd_mf, ("tire",), tire_keys=("PKX1", "PXX9"))
     with pytest.raises(ValueError, match="--tune burckhardt needs"):
         preset_trainables(nd_mf, ("burckhardt",))
+
+
+def test_init_starts_the_filter_tyre_at_a_tir_coefficient(nd_mf):
+    from vke_jax.workflows.tuning.presets import initial_model
+
+    model = initial_model(nd_mf, ("tire",), {"PKX1": 17.35, "PKY1": -12.26})
+    assert float(model.tire.PKX1) == 17.35 and float(model.tire.PKY1) == -12.26
+    assert float(model.tire.PDX1) == pytest.approx(1.0422)  # the rest as in the file
+    assert float(nd_mf.model.tire.PKX1) == pytest.approx(21.687)  # the estimator unchanged
+    with pytest.raises(ValueError, match="needs a filter with a Magic Formula tyre"):
+        initial_model("nd", ("q",), {"PKX1": 17.0})
+    with pytest.raises(ValueError, match=r"unknown --init keys \['PXX9'\]"):
+        initial_model(nd_mf, ("tire",), {"PXX9": 1.0})
+
+
+def test_neg_exp_transform_round_trips_a_negative_coefficient(nd_mf):
+    from vke_jax.workflows.tuning.transforms import apply_unconstrained, initial_unconstrained
+
+    (pky1,) = preset_trainables(nd_mf, ("tire",), tire_keys=("PKY1",))
+    assert pky1.transform == "neg_exp"
+    theta = initial_unconstrained(nd_mf.model, (pky1,))
+    assert float(theta["PKY1"]) == pytest.approx(np.log(15.324))
+    back = apply_unconstrained(nd_mf.model, (pky1,), {"PKY1": theta["PKY1"] + np.log(1.2)})
+    assert float(back.tire.PKY1) == pytest.approx(-15.324 * 1.2)

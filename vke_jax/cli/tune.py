@@ -10,6 +10,7 @@ from ..estimators import estimator_names, get_estimator
 from ..io import ensure_writable_dir, save_filter_params, staged_dir, write_json
 from ..plots import save_figures
 from ..plots.tuning import plot_history
+from ..vehicle.magic_formula import coefficient_names
 from ..workflows.tuning import INIT_KEYS, TUNE_TARGETS, run_tuning
 from ..workflows.tuning.presets import DEFAULT_TIRE_KEYS
 from ._args import parse_names
@@ -32,10 +33,13 @@ def add_parser(subparsers) -> None:
                    help="the registered filter estimator to tune (one with a design model: "
                    f"from {', '.join(estimator_names())})")  # fmt: skip
     p.add_argument("--tune", required=True, type=_targets,
-                   help=f"comma-separated targets from {', '.join(TUNE_TARGETS)}")  # fmt: skip
+                   help=f"comma-separated targets from {', '.join(TUNE_TARGETS)} (tire: the "
+                   "--tire file's --tire-coefficients, written as tire.tir)")  # fmt: skip
     p.add_argument("--loss", choices=("rmse", "nll", "nees"), default="rmse")
     p.add_argument("--init", type=_init, default={},
-                   help="starting values, e.g. c1=0.8,c2=20,c3=0.3 or q_lambda=1e-4")  # fmt: skip
+                   help="starting values, e.g. c1=0.8,c2=20,c3=0.3 or q_lambda=1e-4; with "
+                   "--tire, .tir coefficients start the filter's tyre (e.g. PKY1=-12.3) while "
+                   "the plant keeps the file's: a recovery run")  # fmt: skip
     p.add_argument("--scales", type=_scales, default={},
                    help="rmse loss: the error per quantity that counts as one unit, in its SI "
                    "unit, e.g. vx=0.02,vy=0.02 (defaults: 0.1 m/s, 0.01 rad/s, 100 N); a "
@@ -66,7 +70,10 @@ def add_parser(subparsers) -> None:
     add_vehicle_argument(p)
     p.add_argument("--tire-coefficients", type=parse_names, default=DEFAULT_TIRE_KEYS,
                    metavar="KEYS", help="--tune tire: the .tir coefficients to fit, the rest "
-                   f"frozen ({','.join(DEFAULT_TIRE_KEYS)}: what the sensors see)")  # fmt: skip
+                   f"frozen (default {','.join(DEFAULT_TIRE_KEYS)}: on the thesis manoeuvre "
+                   "the NLL recovers the cornering stiffness PKY1 and the longitudinal peak "
+                   "PDX1 against the frozen lateral peak PDY1; PKX1 comes out 15-19%% low, and "
+                   "PDX1 with PDY1 together trade off with lambda; docs/model.md)")  # fmt: skip
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=run)
@@ -125,7 +132,16 @@ def _seconds(text: str) -> float:
 
 
 def _init(text: str) -> dict[str, float]:
-    return _key_values(text, "--init", INIT_KEYS)
+    # A .tir coefficient starts the filter's Magic Formula tyre there (`initial_model`).
+    tir_keys = coefficient_names()
+    for item in (v for v in text.split(",") if v.strip()):
+        key = item.partition("=")[0].strip()
+        if key not in INIT_KEYS and key not in tir_keys:
+            raise argparse.ArgumentTypeError(
+                f"unknown --init key {key!r}; use {', '.join(INIT_KEYS)} or, with --tire, a "
+                ".tir coefficient such as PKX1"
+            )
+    return _key_values(text, "--init", (*INIT_KEYS, *tir_keys))
 
 
 def _scales(text: str) -> dict[str, float]:

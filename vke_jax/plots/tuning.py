@@ -21,7 +21,8 @@ def plot_history(history: Mapping[str, np.ndarray], trainables: Sequence) -> Fig
         trainables: the fit's `Trainable`s (a "diag_exp" one is drawn by its diagonal).
 
     Returns:
-        The figure (1 + len(trainables) panels, log scale).
+        The figure (1 + len(trainables) panels, log scale; linear for a parameter that
+        is not positive throughout).
     """
     fig = Figure(figsize=(7, 2.4 * (1 + len(trainables))))
     axes = np.atleast_1d(fig.subplots(1 + len(trainables), 1))
@@ -34,7 +35,8 @@ def plot_history(history: Mapping[str, np.ndarray], trainables: Sequence) -> Fig
         if t.transform == "diag_exp":
             n = int(np.sqrt(values.shape[1]))
             values = values[:, :: n + 1]
-        ax.semilogy(values)
+        # A log axis draws nothing of a negative leaf (an ISO-W PKY1, say): linear there.
+        (ax.semilogy if np.all(values > 0) else ax.plot)(values)
         ax.set_ylabel(t.name)
     axes[-1].set_xlabel("step")
     for ax in axes:

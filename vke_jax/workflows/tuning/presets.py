@@ -22,9 +22,12 @@ from .losses import (
 from .transforms import Trainable
 
 TUNE_TARGETS = ("q", "r", "burckhardt", "lambda-noise", "tire")
-# The Magic Formula coefficients "tire" tunes by default: the slip and cornering stiffnesses,
-# the ones the thesis' sensors identify (docs/model.md, "Magic Formula tyres").
-DEFAULT_TIRE_KEYS = ("PKX1", "PKY1")
+# The Magic Formula coefficients "tire" tunes by default: the ones the NLL of the thesis'
+# manoeuvre recovers (docs/model.md, "Magic Formula tyres", measured): the cornering
+# stiffness PKY1 (NLL minimum +3.5% off at 1 kHz) and the longitudinal peak PDX1 against the
+# frozen lateral one (-3.7%). PKX1's minimum is 15-19% low (a design-model bias), and the
+# common scale of PDX1 and PDY1 is lambda's.
+DEFAULT_TIRE_KEYS = ("PDX1", "PKY1")
 # The keys of `vke tune --init` (see `initial_model`).
 INIT_KEYS = ("c1", "c2", "c3", "q_lambda", "q", "r")
 
@@ -62,9 +65,10 @@ def preset_trainables(
     - "lambda-noise" (a model with a state "lam", e.g. ND): the random-walk intensity
       Q[i, i] of lambda (i = 7 in the ND model).
     - "tire" (a model whose `tire` is one `MagicFormulaParams`): the coefficients
-      `tire_keys` (default `DEFAULT_TIRE_KEYS`, PKX1 and PKY1), the others frozen; a
-      positive one log-parametrised, any other as it is. The peaks PDX1, PDY1 trade off
-      with lambda as c1 does.
+      `tire_keys` (default `DEFAULT_TIRE_KEYS`), the others frozen; a positive one
+      log-parametrised ("exp"), a negative one as -exp ("neg_exp"), a zero one as it is.
+      The common scale of the peaks PDX1, PDY1 trades off with lambda as c1 does: tune one
+      of them, not both.
 
     Args:
         estimator: a registered name or an estimator with a design model.
@@ -114,9 +118,11 @@ def _tire_trainables(est, keys: Sequence[str]) -> list[Trainable]:
                          f".tir keys {', '.join(known)}.")  # fmt: skip
     out = []
     for key in keys:
-        positive = float(np.asarray(getattr(tire, key))) > 0
-        out.append(Trainable(key, lambda m, k=key: getattr(m.tire, k),
-                             "exp" if positive else "identity"))  # fmt: skip
+        # Signed log-parametrisation: Adam's steps are relative, whatever the coefficient's
+        # scale (PKX1 ~ 20, PDX1 ~ 1); a coefficient at 0 is tuned as it is.
+        value = float(np.asarray(getattr(tire, key)))
+        transform = "exp" if value > 0 else "neg_exp" if value < 0 else "identity"
+        out.append(Trainable(key, lambda m, k=key: getattr(m.tire, k), transform))
     return out
 
 
@@ -140,16 +146,27 @@ def initial_model(
             the log-parametrised diagonal needs positive starting values).
         init: {key: value} with keys from `INIT_KEYS`: c1, c2, c3 (the tire's Burckhardt
             coefficients [-]), q_lambda (lambda's random-walk intensity [1/s]), q and r
-            (Q = q I, R = r I in the model's units).
+            (Q = q I, R = r I in the model's units); or, for a model with a Magic Formula
+            tyre, any `.tir` coefficient (e.g. PKX1=17.3): the filter's start, while the
+            simulated plant keeps the tyre it was given (a recovery run).
 
     Raises:
         ValueError: an unknown key, or one the estimator's model does not have.
     """
     est = tunable_estimator(estimator)
     model = est.model
-    unknown = [k for k in init if k not in INIT_KEYS]
+    mf_keys = [k for k in init if k in coefficient_names()]
+    unknown = [k for k in init if k not in INIT_KEYS and k not in mf_keys]
     if unknown:
-        raise ValueError(f"unknown --init keys {unknown}; use {', '.join(INIT_KEYS)}.")
+        raise ValueError(f"unknown --init keys {unknown}; use {', '.join(INIT_KEYS)} or, with "
+                         "a Magic Formula tyre (--tire), its .tir coefficients.")  # fmt: skip
+    if mf_keys:
+        if not isinstance(getattr(model, "tire", None), MagicFormulaParams):
+            raise ValueError(f"--init {mf_keys[0]} is a Magic Formula coefficient: it needs "
+                             "a filter with a Magic Formula tyre (--filter nd --tire "
+                             "FILE.tir).")  # fmt: skip
+        model = eqx.tree_at(lambda m: tuple(getattr(m.tire, k) for k in mf_keys), model,
+                            tuple(float(init[k]) for k in mf_keys))  # fmt: skip
     for key in ("c1", "c2", "c3"):
         if key in init:
             if not has_tire(model):

@@ -9,6 +9,7 @@ import numpy as np
 
 from ...estimators import AbstractEstimator
 from ...evaluation.metrics import friction_curve_error
+from ...vehicle.magic_formula import MagicFormulaParams
 from ...vehicle.params import BurckhardtParams
 from .batches import TuningBatch, held_out_rmse, tuning_batches
 from .fitting import FitResult, fit
@@ -158,7 +159,9 @@ def run_tuning(
             the estimator's design model the same car (`vke tune --vehicle` does).
 
     Returns:
-        A `TuningOutcome`.
+        A `TuningOutcome`; with the "tire" target and a Magic Formula plant tyre its report
+        also has "tire_coefficients": {key: {"start", "tuned", "plant"}} (a recovery run's
+        result against the plant's values).
 
     Raises:
         ValueError: bad arguments, found before any simulation.
@@ -204,4 +207,15 @@ def run_tuning(
     report = tuning_report(est, targets, loss, trainables=trainables, result=result,
                            given=given, start_model=model0, losses=losses, test=test,
                            scales=scales, nll=nll, gradient=gradient, started=started)  # fmt: skip
+    if "tire" in targets and isinstance(plant_tire, MagicFormulaParams):
+        # A recovery run (`--init PKX1=...`) is judged against the plant's tyre.
+        report["tire_coefficients"] = {
+            t.name: {"start": float(t.get(given)), "tuned": float(t.get(result.params)),
+                     "plant": float(np.asarray(getattr(plant_tire, t.name)))}
+            for t in trainables
+        }  # fmt: skip
+        for key, v in report["tire_coefficients"].items():
+            off = f" ({100 * (v['tuned'] / v['plant'] - 1):+.1f}%)" if v["plant"] else ""
+            say(f"{key}: start {v['start']:.5g}, tuned {v['tuned']:.5g}, plant "
+                f"{v['plant']:.5g}{off}")  # fmt: skip
     return TuningOutcome(est, trainables, result, report)

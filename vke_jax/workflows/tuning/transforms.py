@@ -10,12 +10,14 @@ import numpy as np
 
 from ..._types import Array
 
-Transform = Literal["exp", "softplus", "identity", "diag_exp", "cholesky"]
+Transform = Literal["exp", "neg_exp", "softplus", "identity", "diag_exp", "cholesky"]
 
 
 def _forward(transform: str, theta):
     if transform == "exp":
         return jnp.exp(theta)
+    if transform == "neg_exp":  # a negative scalar (e.g. PKY1 in ISO-W), in relative steps
+        return -jnp.exp(theta)
     if transform == "softplus":
         return jax.nn.softplus(theta)
     if transform == "identity":
@@ -29,7 +31,8 @@ def _forward(transform: str, theta):
         L = L.at[np.arange(n), np.arange(n)].set(jnp.exp(jnp.diagonal(L)))
         return L @ L.T
     raise ValueError(
-        f"unknown transform {transform!r}; use exp, softplus, identity, diag_exp or cholesky."
+        f"unknown transform {transform!r}; use exp, neg_exp, softplus, identity, diag_exp or "
+        "cholesky."
     )
 
 
@@ -37,6 +40,8 @@ def _inverse(transform: str, value):
     value = jnp.asarray(value, float)
     if transform == "exp":
         return jnp.log(value)
+    if transform == "neg_exp":
+        return jnp.log(-value)
     if transform == "softplus":
         return value + jnp.log(-jnp.expm1(-value))
     if transform == "identity":
@@ -56,9 +61,9 @@ class Trainable(eqx.Module):
     Attributes:
         name: label in the history and reports (e.g. "c2", "Q_diag").
         where: function from the parameters to the leaf, as for `eqx.tree_at`.
-        transform: "exp" or "softplus" (positive scalar/array), "identity", "diag_exp"
-            (a diagonal covariance from its log-diagonal) or "cholesky" (a full covariance
-            from a Cholesky factor with log-diagonal).
+        transform: "exp" or "softplus" (positive scalar/array), "neg_exp" (negative),
+            "identity", "diag_exp" (a diagonal covariance from its log-diagonal) or
+            "cholesky" (a full covariance from a Cholesky factor with log-diagonal).
         index: train only this entry of the leaf array (e.g. (7, 7) for the lambda noise
             in the ND model's Q); None trains the whole leaf.
 
