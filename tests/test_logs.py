@@ -187,24 +187,26 @@ def test_estimator_object_name_and_filter_alias():
 
 
 def test_divergence_is_nan_from_the_first_diverged_row_across_chunks(tmp_path):
-    # Absurd lateral accelerations from row 30 on: the ND filter diverges there, in the
-    # second of three 25-row chunks (the last one padded); the rows from there are NaN.
+    # Absurd lateral accelerations from row 30 on: the ND filter's state stays in its
+    # physical range after the first such update and leaves it at the second (row 31), in
+    # the second of three 25-row chunks (the last one padded); the rows from there are NaN.
     cols = _good(60)
     cols["ay"][30:] = 1e4
     ref = estimate(cols)
-    assert ref.diverged_row == 30
-    assert np.isnan(ref.table[30:, 1:-1]).all() and np.isfinite(ref.table[:30]).all()
-    assert (ref.column("fit_ok")[30:] == 0).all()  # diverged rows do not fit
-    assert ref.diverged_time == cols["t"][30] and "after a step of dt" in ref.diverged_reason
+    d = 31
+    assert ref.diverged_row == d
+    assert np.isnan(ref.table[d:, 1:-1]).all() and np.isfinite(ref.table[:d]).all()
+    assert (ref.column("fit_ok")[d:] == 0).all()  # diverged rows do not fit
+    assert ref.diverged_time == cols["t"][d] and "after a step of dt" in ref.diverged_reason
     np.testing.assert_array_equal(ref.table[:, 0], cols["t"])
     path = _write(tmp_path / "log.csv", cols)
     out = tmp_path / "out.csv"
     info = estimate_csv(path, str(out), chunk_size=25)
-    assert info.diverged_row == 30 and info.rows == 60
+    assert info.diverged_row == d and info.rows == 60
     np.testing.assert_array_equal(info.kept, ref.table)
     lines = out.read_text().splitlines()
     assert lines[0].split(",") == list(output_columns("nd"))
-    assert lines[31].split(",")[1:] == [""] * 16 + ["0.0"] and "" not in lines[30].split(",")
+    assert lines[d + 1].split(",")[1:] == [""] * 16 + ["0.0"] and "" not in lines[d].split(",")
 
 
 def test_columns_and_initial_state():
