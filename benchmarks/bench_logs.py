@@ -2,10 +2,11 @@
 
 Simulates the thesis manoeuvre followed by cruising for `--rows` samples at 1 kHz, writes the
 noisy log CSV (not timed), then runs `vke_jax.workflows.logs.estimate_csv` twice with the ND filter:
-the first run includes compiling the chunk program (one: the last chunk is padded), the second
-is warm. Each run is a validation pass over the file plus a read-filter-write pass, `--chunk`
-rows at a time; the peak resident memory (ru_maxrss) shows that memory does not grow with the
-log.
+the first run includes compiling the filter program (one: `logs.PIECE`-sample pieces, the
+last padded), the second is warm. Each run is a validation pass over the file plus a
+filter-write pass, `--chunk` rows at a time (the file is read again only past
+`logs.HOLD_ROWS` rows); the peak resident memory (ru_maxrss) shows that memory does not grow
+with the log beyond that.
 
 Run:  python benchmarks/bench_logs.py [--rows 200000] [--chunk 20000] [--filter nd]
       (--rows 1000000 for the million-row log)

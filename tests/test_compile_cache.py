@@ -4,21 +4,28 @@ The Monte-Carlo pipeline (plant + sensors + estimators + metrics) used to hold h
 callbacks (`eqx.error_if` on the initial speed, diffrax's `throw` and its saveat checks),
 so JAX never wrote it to the persistent cache. Now a second `vke montecarlo` of the same
 configuration, in a new process, loads it from disk; a failed plant solve is a result flag
-that the host turns into the same error after the run.
+that the host turns into the same error after the run. The log runner compiles one filter
+program for logs of every length, and the continuous-time filter calls no host function.
 """
 
+import contextlib
 import json
+import logging
 import os
 import subprocess
 import sys
 import warnings
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import ScalarModel
 
 from vke_jax.cli import build_parser
 from vke_jax.compilation_cache import CACHE_ENV, NO_CACHE_ENV, cli_compilation_cache
+from vke_jax.filters.continuous import ContinuousSolveError, check_solves, run_continuous_filter
+from vke_jax.workflows import logs
 from vke_jax.workflows.montecarlo import monte_carlo
 from vke_jax.workflows.montecarlo import program as mc_program
 
@@ -102,3 +109,72 @@ def test_a_failed_plant_solve_is_a_flag_raised_on_the_host():
     # The program compiled before the check: it calls no host function.
     compiled = next(reversed(mc_program._EXECUTABLES.values()))
     assert "callback" not in compiled.as_text()
+
+
+@contextlib.contextmanager
+def _programs_compiled(name):
+    """Collects the names of the programs JAX traces and compiles (`jax.log_compiles`)."""
+    names = []
+
+    class Listen(logging.Handler):
+        def emit(self, record):
+            text = record.getMessage()
+            if text.startswith(f"Compiling jit({name})"):
+                names.append(text)
+
+    log = logging.getLogger("jax._src.interpreters.pxla")
+    handler = Listen()
+    log.addHandler(handler)
+    try:
+        with jax.log_compiles():
+            yield names
+    finally:
+        log.removeHandler(handler)
+
+
+def _log(rows):
+    t = 0.01 * np.arange(rows)
+    wave = np.sin(t)
+    return {"t": t, "delta": 0.02 * wave, "omega_f": np.full(rows, 75.0),
+            "omega_r": np.full(rows, 75.5), "r": 0.05 * wave, "ax": np.full(rows, -0.1),
+            "ay": 1.2 * wave, "Tb": np.full(rows, 100.0)}  # fmt: skip
+
+
+def test_logs_of_any_length_run_one_compiled_filter_program():
+    # Every log runs in pieces of `PIECE` samples (the last one padded), so a second log of
+    # another length, longer than a piece, reuses the program (and, in a new process, the
+    # persistent cache's entry of it).
+    with _programs_compiled("_run_chunk") as compiled:
+        short = logs.estimate(_log(30), estimator="ls")
+    with _programs_compiled("_run_chunk") as again:
+        whole = logs.estimate(_log(logs.PIECE + 300), estimator="ls")
+        blocks = logs.estimate(_log(logs.PIECE + 300), estimator="ls", chunk_size=700)
+    assert len(compiled) <= 1 and again == [], (compiled, again)
+    assert short.table.shape[0] == 30 and np.isfinite(short.column("vx")).all()
+    # Pieces and blocks carry the filter state exactly: the numbers do not depend on them.
+    assert np.array_equal(whole.table, blocks.table, equal_nan=True)
+
+
+class _Decay(ScalarModel):
+    def dynamics(self, x, u):
+        return -x
+
+
+def test_the_continuous_filter_program_calls_no_host_function():
+    model = _Decay()
+    ts = jnp.linspace(0.0, 0.2, 21)
+    zs = jnp.exp(-ts)[:, None]
+
+    def run(ts):
+        return run_continuous_filter(model, jnp.ones(1), jnp.eye(1), ts, jnp.zeros((21, 0)), zs)
+
+    assert "callback" not in jax.jit(run).lower(ts).as_text()
+    result, stats = jax.jit(run)(ts)
+    check_solves(stats)
+    assert not bool(result.diverged)
+    # Times out of order inside a compiled program: a result flag with its reason, no NaNs.
+    result, stats = jax.jit(run)(ts.at[5].set(ts[3]))
+    assert not bool(stats.success) and bool(result.diverged)
+    assert np.isfinite(np.asarray(result.x)).all()
+    with pytest.raises(ContinuousSolveError, match="sample times ts are not strictly increasing"):
+        check_solves(stats)

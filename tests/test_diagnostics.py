@@ -15,7 +15,8 @@ from vke_jax.evaluation.diagnostics import (
     default_fit_margin,
 )
 from vke_jax.filters.models.linear_stochastic import LinearStochasticModel
-from vke_jax.workflows.logs import estimate, output_columns
+from vke_jax.io import write_csv
+from vke_jax.workflows.logs import estimate, estimate_csv, output_columns
 
 RATE = 100.0
 DURATION = 2.0
@@ -86,9 +87,24 @@ def test_wrong_units_and_signs_are_flagged(record, name, estimator, cause):
     assert est.column("t")[0] <= a <= b <= est.column("t")[-1]
     assert f"the log does not fit the {estimator} design model from t = " in fit.message
     assert f"worst {fit.worst[0][0]} (" in fit.message
-    # And the likely cause, computed from the data.
+    # And the likely cause, computed from the data: it concerns the whole log, so every
+    # row is marked.
     assert len(fit.causes) == 1
     assert re.search(cause, fit.causes[0]), fit.causes
+    np.testing.assert_array_equal(est.column("fit_ok"), 0.0)
+
+
+def test_a_cause_in_the_data_marks_every_row_where_the_innovations_do_not_see_it(record, tmp_path):
+    # The LS force random walks absorb accelerations in g: no innovation exceeds its bound,
+    # the data checks name the cause, and fit_ok is 0 on every row, in memory and streamed.
+    wrong = _case(record, "g")
+    est = estimate(wrong, estimator="ls")
+    assert not est.fit.ok and est.fit.misfit_rows == 0 and "given in g?" in est.fit.message
+    np.testing.assert_array_equal(est.column("fit_ok"), 0.0)
+    path = str(tmp_path / "g.csv")
+    write_csv(path, list(wrong), np.column_stack(list(wrong.values())))
+    run = estimate_csv(path, str(tmp_path / "out.csv"), estimator="ls", chunk_size=50)
+    np.testing.assert_array_equal(run.kept, est.table)
 
 
 def test_chi2_quantile_matches_scipy():

@@ -60,7 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._linalg import cho_solve_unrolled, cholesky_unrolled, spd_inverse_unrolled, symmetrize
-from .._solver_stats import SolveStatistics, save_at, solve_statistics
+from .._solver_stats import SolveStatistics, no_host_callbacks, save_at, solve_statistics
 from .._types import ArrayLike, Float, ScalarLike
 from ._innovation import gain, innovation_terms, is_healthy, masked_measurement, output_moments
 from .ekf import AbstractDesignModel, FilterResult, _check_run_inputs
@@ -108,10 +108,20 @@ class ContinuousOptions(eqx.Module):
                 "max_steps": self.max_steps, "record_steps": self.record_steps}  # fmt: skip
 
 
+# This module's own result code (diffrax's are >= 0): sample times that are not strictly
+# increasing, found inside a compiled program (`run_continuous_filter` checks concrete
+# times on the host first; a traced check would be a host callback).
+UNORDERED_TIMES = -1
+
+
 def failure_message(code) -> str:
-    """diffrax's explanation of a result code of `ContinuousStats.result`."""
+    """diffrax's explanation of a result code of `ContinuousStats.result` (or this
+    module's, `UNORDERED_TIMES`)."""
     messages = diffrax.RESULTS._index_to_message
     code = int(code)
+    if code == UNORDERED_TIMES:
+        return ("the sample times ts are not strictly increasing and finite; sort the "
+                "record and drop repeated times")  # fmt: skip
     if 0 <= code < len(messages):
         return messages[code] or "success"
     return f"unknown diffrax result code {code}"
@@ -251,19 +261,23 @@ def _solve(model, x0, P0, ts, us, zs, *, rtol, atol, solver, form, max_steps, re
         diffrax.PIDController(rtol=rtol, atol=atol, norm=_error_norm),
         jump_ts=ts[1:-1] if T > 2 else None,
     )
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_vector_field),
-        diffrax.Dopri5() if solver is None else solver,
-        t0=ts[0],
-        t1=ts[-1],
-        dt0=None,
-        y0=y0,
-        args=(model, ts, us, zs, form, scale),
-        saveat=save_at(ts, record_steps=record_steps),
-        stepsize_controller=controller,
-        max_steps=max_steps,
-        throw=False,
-    )
+    # No host callback in the program (diffrax's `error_if` input checks trace as NaN
+    # poisoning; `run_continuous_filter` checked concrete inputs on the host and a failed
+    # solve is a result flag), so JAX can keep it in the persistent compilation cache.
+    with no_host_callbacks():
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(_vector_field),
+            diffrax.Dopri5() if solver is None else solver,
+            t0=ts[0],
+            t1=ts[-1],
+            dt0=None,
+            y0=y0,
+            args=(model, ts, us, zs, form, scale),
+            saveat=save_at(ts, record_steps=record_steps),
+            stepsize_controller=controller,
+            max_steps=max_steps,
+            throw=False,
+        )
     return sol, scale
 
 
@@ -367,6 +381,12 @@ def run_continuous_filter(
     )  # fmt: skip
     ys = sol.ys[0]
     solved = solve_statistics(sol, ts[0], ts[-1], record_steps=record_steps, skip_slivers=True)
+    # Traced times were not checked on the host (diffrax's checks only poison with NaN).
+    ordered = jnp.all(jnp.isfinite(ts)) & jnp.all(ts[1:] > ts[:-1])
+    solved = eqx.tree_at(
+        lambda s: (s.success, s.result), solved,
+        (solved.success & ordered, jnp.where(ordered, solved.result, UNORDERED_TIMES)),
+    )  # fmt: skip
     xs, Ps, diverged, diverged_index = _hold_last_good(
         model, ys[:, :n], _covariances(ys[:, n:].reshape(T, n, n), form, scale), x0, P0,
         solved.success,

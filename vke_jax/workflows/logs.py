@@ -20,18 +20,22 @@ samples); an input missing in the first row is an error.
 A log has no true initial state. The filters start from the data (the estimator's
 `log_prior`): vx0 = Rw (omega_f + omega_r)/2 and r0 = r of the first row, vy0 = 0,
 lambda0 = 1, with the prior variances `LOG_PRIOR_VAR` (vx, vy: 1 m^2/s^2, r: 0.01 rad^2/s^2,
-lambda: 1; the ND suspension states: 1, the rates' physical range; the LS wheel speeds:
+lambda: 1; the ND suspension states: the estimator's `suspension_P0` (1e-3 for "nd", a car
+driving normally), else 1, the rates' physical range; the LS wheel speeds:
 1 rad^2/s^2, the LS force chains: the thesis' 1e6). Every one of these is a keyword of
 `estimate`.
 
 Long logs are processed in chunks of `chunk_size` rows: a filter estimator carries its
 `FilterState` (x, P, time, held input, sample index, divergence) from one chunk to the next
 (`vke_jax.filters.ekf.run_steps`), so the result equals the unchunked run, the split start
-spanning chunks included. The last chunk is padded to the chunk length with samples marked
-invalid (they leave the state as it is), so every chunk runs one compiled program. An
+spanning chunks included. The filter itself runs every chunk in pieces of `PIECE` samples,
+the last one padded with samples marked invalid (they leave the state as it is): one
+compiled program per filter configuration, whatever the log's length and the chunk size
+(a second log reuses it, from the persistent compilation cache in a new process). An
 estimator without a design model (the kinematic) is memoryless and runs block by block.
 `estimate_csv` streams a CSV file: it validates the whole file first (so a bad file fails
-before any work), then reads, filters and writes one chunk at a time.
+before any work), then reads, filters and writes one chunk at a time (a log of up to
+`HOLD_ROWS` rows is kept from the check instead of being read twice).
 
 `smooth=True` (`vke estimate --smooth`) writes the fixed-interval (RTS) smoother's estimates
 in the same columns instead (`filters.smoother`; the forward pass keeps the filter state
@@ -45,9 +49,12 @@ If the filter diverges, the estimates from the first diverged row on are NaN and
 
 Every run is also judged for model fit (`evaluation.diagnostics.FitMonitor`): the last
 column, ``fit_ok``, is 1 where the filter's innovations stay within their windowed
-chi-square bound and 0 where they do not (and on diverged rows; empty for an estimator
-without innovations), and `LogEstimate.fit` / `LogRun.fit` is the `FitReport` whose
-`message` names the worst signals, the time span and likely causes (units, signs).
+chi-square bound and 0 where they do not (and on diverged rows, and on every row when the
+data checks of the whole log, run before the filter, name a likely cause: accelerations in
+g, wheel speeds in m/s, a negated brake torque, zero wheel speeds while moving, squeezed
+times; empty for an estimator without innovations), and `LogEstimate.fit` / `LogRun.fit`
+is the `FitReport` whose `message` names the worst signals, the time span and likely causes
+(units, signs).
 """
 
 import math
@@ -66,12 +73,19 @@ from ..evaluation.diagnostics import FitMonitor, FitReport, default_fit_margin, 
 from ..filters.ekf import FilterOptions, init_state, model_bounds, run_steps
 from ..io.files import atomic_open
 from ..io.logs import as_columns, csv_blocks
-from ..io.tables import write_rows
+from ..io.tables import format_cell, write_rows
 from ..vehicle.params import VehicleParams
 from ._log_smoothing import smooth_log
 
 MIN_ROWS = 10
 DEFAULT_CHUNK = 20_000
+# The filter runs a log in pieces of this many samples, the last one padded: one compiled
+# program per filter configuration for every log and chunk size (short logs cost at most
+# PIECE padded steps, long ones lose at most PIECE - 1 steps to padding).
+PIECE = 2048
+# `estimate_csv` keeps a log's validated columns from the check pass up to this many rows
+# (8 columns: 32 MiB) instead of reading the file a second time.
+HOLD_ROWS = 500_000
 # Unit checks: beyond these a log is almost surely in other units.
 MAX_DELTA = 1.0  # rad (57 deg at the road wheel)
 MAX_WHEEL_SPEED = 150.0  # m/s of wheel surface speed (540 km/h): more looks like rpm
@@ -298,10 +312,30 @@ def _run_chunk(est, state, ts, us, zs, valid):
     return state, run.estimate, run.std, run.lam, run.lam_std, fit
 
 
+def _checked_data(cols):
+    """The log's columns that the model-fit monitor's data checks read."""
+    keys = ("omega_f", "omega_r", "r", "ax", "ay", "Tb")
+    return {c: cols[c] for c in keys if c in cols}
+
+
+class _DataCheck:
+    """The model-fit monitor's data checks (units, signs, time base) over a whole log, block
+    by block, before the filter runs: a likely cause they name concerns every row."""
+
+    def __init__(self, est: AbstractEstimator):
+        self.monitor = FitMonitor((), wheel_radius=_wheel_radius(est), margin=1.0)
+
+    def block(self, cols: dict[str, np.ndarray]) -> None:
+        self.monitor.block(cols["t"], _checked_data(cols), None, None)
+
+    def causes(self) -> tuple[str, ...]:
+        return self.monitor.causes()
+
+
 class _Runner:
     """Runs an estimator over consecutive blocks of a log (a filter carrying its state)."""
 
-    def __init__(self, est: AbstractEstimator, x0, P0, length: int, fit_margin=None):
+    def __init__(self, est: AbstractEstimator, x0, P0, fit_margin=None, *, length=PIECE):
         if not isinstance(est, FilterEstimator) and est.model is not None:
             raise ValueError(
                 f"the {est.name!r} estimator has a design model but is not a FilterEstimator; "
@@ -310,7 +344,7 @@ class _Runner:
             )
         self.est = est
         self.x0, self.P0 = x0, P0
-        self.length = length  # every filter chunk is padded to this many samples
+        self.length = length  # the filter runs pieces of this many samples (one program)
         self.state = None
         self.checkpoints = []  # the state before each chunk (for the smoother)
         self.rows = 0
@@ -320,6 +354,9 @@ class _Runner:
         names = () if est.model is None else tuple(est.model.measurement_names)
         margin = default_fit_margin(est.model) if fit_margin is None else fit_margin
         self.monitor = FitMonitor(names, wheel_radius=_wheel_radius(est), margin=margin)
+        # Set before the run when the data checks of the whole log name a likely cause (a
+        # unit, sign or time-base error concerns every row): then fit_ok is 0 everywhere.
+        self.misfit_everywhere = False
         if est.model is not None:
             # What `run_filter` checks of the model, once for the whole log.
             model_bounds(est.model, est.options)
@@ -336,13 +373,27 @@ class _Runner:
         return np.concatenate(parts, axis=1)
 
     def _data(self, cols):
-        # The log's columns that the monitor's data checks read.
-        keys = ("omega_f", "omega_r", "r", "ax", "ay", "Tb")
-        return {c: cols[c] for c in keys if c in cols}
+        return _checked_data(cols)
+
+    def mark_misfit_everywhere(self, causes: tuple[str, ...]) -> None:
+        """The data checks of the whole log (`_DataCheck`, run before the filter) named
+        these likely causes: a filter's fit_ok is then 0 on every row."""
+        self.misfit_everywhere = bool(causes) and self.est.model is not None
 
     def fit(self) -> FitReport:
         """The model-fit verdict on the rows run so far."""
         return self.monitor.report(f"the {self.est.name} design model")
+
+    def _piece(self, t, us, zs, a, b):
+        """(ts, us, zs, valid) of rows a:b padded to `length` samples (one program)."""
+        pad = self.length - (b - a)
+        ts, us, zs = t[a:b], us[a:b], zs[a:b]
+        if pad > 0:
+            # The last time (dt = 0) and input, no measurement: a harmless no-op sample.
+            ts = np.concatenate([ts, np.full(pad, ts[-1])])
+            us = np.concatenate([us, np.repeat(us[-1:], pad, axis=0)])
+            zs = np.concatenate([zs, np.full((pad, zs.shape[1]), np.nan)])
+        return ts, us, zs, np.arange(self.length) < b - a
 
     def block(self, cols: dict[str, np.ndarray]) -> np.ndarray:
         """The estimate table (n, k) of the next n rows of the log (validated columns)."""
@@ -359,24 +410,30 @@ class _Runner:
             width = len(ESTIMATE_NAMES) * 2 + (2 if self.est.has_lambda else 0)
             self.monitor.block(t, self._data(cols), None, None)  # the data checks only
             return np.column_stack([t, np.full((n, width), np.nan), np.zeros(n)])
-        pad = self.length - n
-        padded = {}
-        for c in ("t", *self.est.signal_names):
-            v = cols[c]
-            if c == "t" or c in self.est.input_names:
-                fill = v[-1]  # the last time (dt = 0) and input: a harmless no-op sample
-            else:
-                fill = np.nan  # no measurement
-            padded[c] = np.concatenate([v, np.full(pad, fill)]) if pad > 0 else v
-        us, zs = self.est.select_signals(padded)
-        valid = np.arange(self.length) < n
-        if self.state is None:
-            self.state = init_state(self.x0, self.P0, padded["t"][0], us[0], never=_NEVER)
-        before = self.state
-        self.checkpoints.append(before)
-        self.state, estimate, std, lam, lam_std, (nu, nis) = _run_chunk(
-            self.est, self.state, padded["t"], us, zs, valid
+        us, zs = (
+            np.stack([np.asarray(cols[c], float) for c in names], -1)
+            for names in (self.est.model.input_names, self.est.model.measurement_names)
         )
+        if self.state is None:
+            self.state = init_state(self.x0, self.P0, t[0], us[0], never=_NEVER)
+        # Every piece of `length` samples, dispatched before any result is read (JAX runs
+        # them while the host pads the next); the state carries from piece to piece.
+        pieces = []
+        for a in range(0, n, self.length):
+            piece = self._piece(t, us, zs, a, min(a + self.length, n))
+            before = self.state
+            self.checkpoints.append(before)
+            self.state, estimate, std, lam, lam_std, (nu, nis) = _run_chunk(
+                self.est, before, *piece
+            )
+            pieces.append((a, before, piece, (estimate, std, lam, lam_std, nu, nis)))
+
+        def rows(k):  # output k of the pieces, their padding dropped: (n, ...)
+            if pieces[0][3][k] is None:
+                return None
+            return np.concatenate([np.asarray(out[k])[: n - a] for a, _, _, out in pieces])
+
+        estimate, std, lam, lam_std, nu, nis = (rows(k) for k in range(6))
         diverged = bool(self.state.diverged)
         # The innovations after a divergence (against a held estimate) say nothing of the
         # log: the monitor judges the rows before it, and only the data of the rest.
@@ -388,6 +445,8 @@ class _Runner:
         if i < n:
             self.monitor.block(t[i:], {c: v[i:] for c, v in data.items()}, None, None)
         fit_ok = np.concatenate([fit_ok, np.zeros(n - i, bool)])
+        if self.misfit_everywhere:
+            fit_ok = np.zeros(n, bool)
         table = self._table(t, estimate, std, lam, lam_std, fit_ok)
         if diverged:
             self.diverged_row = int(self.state.diverged_index)
@@ -396,8 +455,9 @@ class _Runner:
             self.diverged_time = float(t[i])
             # The state just before the diverged sample (the same compiled program, the
             # later samples marked invalid), then that sample's step checked part by part.
-            last_good, *_ = _run_chunk(self.est, before, padded["t"], us, zs,
-                                       np.arange(self.length) < i)  # fmt: skip
+            a, before, (ts, us_p, zs_p, _), _ = pieces[i // self.length]
+            last_good, *_ = _run_chunk(self.est, before, ts, us_p, zs_p,
+                                       np.arange(self.length) < i - a)  # fmt: skip
             self.diverged_reason = divergence_reason(
                 self.est.model, last_good, t[i], us[i], zs[i], options=self.est.options
             )
@@ -532,7 +592,10 @@ def estimate(
     x0, P0 = _start(est, first, x0, P0, start)
     T = len(cols["t"])
     step = T if chunk_size is None else min(chunk_size, T)
-    runner = _Runner(est, x0, P0, step, fit_margin)
+    runner = _Runner(est, x0, P0, fit_margin)
+    check = _DataCheck(est)
+    check.block(cols)
+    runner.mark_misfit_everywhere(check.causes())
     parts = [runner.block({c: v[i : i + step] for c, v in cols.items()}) for i in range(0, T, step)]
     table = np.concatenate(parts)
     if smooth:
@@ -541,6 +604,19 @@ def estimate(
     return LogEstimate(columns, table, name, x0, P0,
                        runner.diverged_row, runner.diverged_time, runner.diverged_reason,
                        runner.fit())  # fmt: skip
+
+
+def _write_table(handle, table: np.ndarray) -> None:
+    """Write a float table as CSV rows: what `io.tables.write_rows` writes (repr of each
+    float, an empty cell for NaN/inf, csv's \\r\\n line ends), one format per row."""
+    line = ",".join(["%r"] * table.shape[1]) + "\r\n"
+    finite = np.isfinite(table).all(axis=1)
+    rows = table.tolist()
+    if finite.all():
+        handle.write("".join([line % tuple(r) for r in rows]))
+        return
+    handle.write("".join([line % tuple(r) if ok else ",".join(map(format_cell, r)) + "\r\n"
+                          for r, ok in zip(rows, finite.tolist(), strict=True)]))  # fmt: skip
 
 
 def estimate_csv(
@@ -593,31 +669,43 @@ def estimate_csv(
         return f"line {i + 2}"
 
     validator = _Validator(est.input_names, Rw=Rw, check_units=check_units, where=where)
+    check = _DataCheck(est)
     first = None
+    held_blocks = []  # the validated blocks, while short enough to keep (not read twice)
     for block in csv_blocks(path, needed, chunk_size):
         block = validator.block(block)
+        check.block(block)
         if first is None:
             first = {c: block[c][0] for c in needed}
+        if held_blocks is not None:
+            held_blocks.append(block)
+            if validator.rows > HOLD_ROWS:
+                held_blocks = None  # a long log: read again, memory stays one block
     rows = validator.rows
     _too_few(rows, f"log file {path!r}")
     x0, P0 = _start(est, first, x0, P0, start)
     keep_every = max(1, rows // 20_000) if keep_every is None else int(keep_every)
     validator = _Validator(est.input_names, Rw=Rw, check_units=False, where=where)
-    runner = _Runner(est, x0, P0, min(chunk_size, rows), fit_margin)
+    runner = _Runner(est, x0, P0, fit_margin)
+    runner.mark_misfit_everywhere(check.causes())
     columns = output_columns(est, keep_filtered=keep_filtered)
     kept = []
     held = []  # with smooth: (validated block, filtered table) until the backward pass
     # Atomic: a failure mid-log leaves no truncated CSV (nor overwrites a good one).
     with atomic_open(out, newline="") as handle:
         write_rows(handle, [columns])
-        for block in csv_blocks(path, needed, chunk_size):
+        if held_blocks is None:
+            blocks = (validator.block(b) for b in csv_blocks(path, needed, chunk_size))
+        else:
+            held_blocks.reverse()  # popped in order: each block is freed once written
+            blocks = (held_blocks.pop() for _ in range(len(held_blocks)))
+        for cols in blocks:
             start_row = runner.rows
-            cols = validator.block(block)
             table = runner.block(cols)
             if smooth:
                 held.append(({c: cols[c] for c in ("t", *est.signal_names)}, table))
                 continue
-            write_rows(handle, table.tolist())
+            _write_table(handle, table)
             offset = (-start_row) % keep_every
             kept.append(table[offset::keep_every])
         if smooth:
@@ -626,7 +714,7 @@ def estimate_csv(
                                     keep_filtered)  # fmt: skip
             del held
             for i in range(0, rows, chunk_size):
-                write_rows(handle, table[i : i + chunk_size].tolist())
+                _write_table(handle, table[i : i + chunk_size])
             kept.append(table[::keep_every])
     return LogRun(rows, columns, runner.diverged_row, x0, P0, np.concatenate(kept),
                   runner.diverged_time, runner.diverged_reason, runner.fit())  # fmt: skip
