@@ -5,14 +5,19 @@ On the thesis manoeuvre (1 kHz) with one sensor record per seed, for each estima
 what `vke estimate` runs) and of filter + smoother (`smooth`, one pass and the checkpointed
 form with `--chunk`), each vmapped over a batch of B seeds, best of `--repeats` calls with
 `block_until_ready`, the programs interleaved
-within each round. The ratio smoother / filter is the number to read (target <= 2x).
+within each round. The ratio smoother / filter is the number to read (target <= 2x); on a
+shared machine the process's CPU time (also printed) is the steadier one.
 
-`--long N` also smooths a synthetic N-row log (the record repeated end to end) through
+`--long N` also smooths a synthetic N-row log (a 10 s sine-with-dwell record repeated end
+to end) through
 `vke_jax.estimate(..., smooth=True)`'s chunked host loop and prints the peak RSS of the
-process (`resource.getrusage`), which must stay bounded (target <= 2 GiB at N = 10^6).
+process (`resource.getrusage`), which must stay bounded (target <= 2 GiB at N = 10^6);
+`--long-compare` then also times `vke_jax.estimate` without smoothing on the same log (the
+log path's forward pass is the filter itself, so its extra cost is one more forward pass and
+the backward pass).
 
 Run:  python benchmarks/bench_smoother.py [--duration 3] [--batch 16] [--repeats 3]
-      [--estimators nd ls] [--chunk 500] [--long 1000000]
+      [--estimators nd ls] [--chunk 500] [--long 1000000 [--long-compare]]
 """
 
 import argparse
@@ -37,16 +42,23 @@ def compiled(fn, args):
     return program, time.perf_counter() - start
 
 
+def cpu_seconds():
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
 def interleaved(programs, args, repeats):
-    """Best time of each program over `repeats` rounds, the programs alternating within a
-    round (a shared machine's load then hits them alike)."""
-    best = [np.inf] * len(programs)
+    """Best wall and best CPU time of each program over `repeats` rounds, the programs
+    alternating within a round (a shared machine's load then hits them alike; the CPU time
+    of the process is the steadier measure there)."""
+    best, best_cpu = [np.inf] * len(programs), [np.inf] * len(programs)
     for _ in range(repeats):
         for i, program in enumerate(programs):
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), cpu_seconds()
             jax.block_until_ready(program(*args))
             best[i] = min(best[i], time.perf_counter() - start)
-    return best
+            best_cpu[i] = min(best_cpu[i], cpu_seconds() - cpu)
+    return best, best_cpu
 
 
 def programs(est, traj, chunk):
@@ -73,7 +85,12 @@ def programs(est, traj, chunk):
     return out
 
 
-def long_log(est_name, rows, traj, chunk):
+def long_log(est_name, rows, rate, chunk, compare):
+    # A 10 s sine-with-dwell record repeated end to end: it starts and ends driving straight
+    # at about the same speed, so the seams are small steps the filter rides through (the
+    # thesis manoeuvre ends 5 m/s slower than it starts, and the filter diverges at a seam).
+    traj = vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.SineWithDwell(),
+                       rate=rate, duration=10.0)  # fmt: skip
     z = np.asarray(vk.sample_sensors(traj, key=jax.random.key(0)))
     signals = {k: np.asarray(v) for k, v in record_signals(traj, z).items()}
     T = len(traj.ts)
@@ -83,13 +100,26 @@ def long_log(est_name, rows, traj, chunk):
     for k, v in signals.items():
         log[k] = np.tile(v, reps)[:rows]
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    start = time.perf_counter()
-    out = vk.estimate(log, estimator=est_name, chunk_size=chunk, smooth=True)
-    wall = time.perf_counter() - start
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    walls = {}
+    for smoothing in (True, False) if compare else (True,):
+        start = time.perf_counter()
+        out = vk.estimate(log, estimator=est_name, chunk_size=chunk, smooth=smoothing)
+        walls[smoothing] = time.perf_counter() - start
+        if smoothing:
+            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+            diverged = out.diverged_row
+            if compare:  # the timed filter run below compiles nothing new
+                start = time.perf_counter()
+                out = vk.estimate(log, estimator=est_name, chunk_size=chunk, smooth=True)
+                walls[smoothing] = time.perf_counter() - start
+    wall = walls[True]
     print(f"long log: {rows} rows, {est_name} smoothed in chunks of {chunk}: {wall:.1f} s "
-          f"({rows / wall:.0f} rows/s), diverged row {out.diverged_row}; peak RSS "
+          f"({rows / wall:.0f} rows/s), diverged row {diverged}; peak RSS "
           f"{peak:.2f} GiB (before the log: {before:.2f} GiB)")  # fmt: skip
+    if compare:
+        # Both after compiling (the smoother's programs hold the filter's).
+        print(f"long log: the filter alone {walls[False]:.1f} s; smoothed / filter "
+              f"{wall / walls[False]:.2f}x")  # fmt: skip
 
 
 def main():
@@ -102,24 +132,28 @@ def main():
     ap.add_argument("--chunk", type=int, default=0, help="also time chunk_size=CHUNK")
     ap.add_argument("--long", type=int, default=0, help="rows of a long log to smooth")
     ap.add_argument("--long-chunk", type=int, default=20_000)
+    ap.add_argument("--long-compare", action="store_true",
+                    help="also time the filter alone on the long log (after the smoother, so "
+                         "the peak RSS is the smoother's)")  # fmt: skip
     args = ap.parse_args()
     traj = vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.ThesisManeuver(),
                        rate=args.rate, duration=args.duration)  # fmt: skip
     keys = jax.vmap(jax.random.key)(jnp.arange(args.batch))
     print(f"{len(traj.ts)} samples, B = {args.batch}, device {jax.devices()[0].platform}")
-    print("| estimator | program | compile [s] | per run [ms] | vs filter |")
-    print("|---|---|---|---|---|")
+    print("| estimator | program | compile [s] | per run [ms] | vs filter | CPU per run [ms] | "
+          "CPU vs filter |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
     for name in args.estimators:
         est = vk.get_estimator(name)
         built = {label: compiled(jax.vmap(fn), (keys,))
                  for label, fn in programs(est, traj, args.chunk).items()}  # fmt: skip
-        runs = interleaved([p for p, _ in built.values()], (keys,), args.repeats)
-        base = 1e3 * runs[0] / args.batch
-        for (label, (_, c)), run in zip(built.items(), runs, strict=True):
-            per_run = 1e3 * run / args.batch
-            print(f"| {name} | {label} | {c:.1f} | {per_run:.2f} | {per_run / base:.2f}x |")
+        runs, cpus = interleaved([p for p, _ in built.values()], (keys,), args.repeats)
+        for (label, (_, c)), run, cpu in zip(built.items(), runs, cpus, strict=True):
+            per_run, cpu_run = 1e3 * run / args.batch, 1e3 * cpu / args.batch
+            print(f"| {name} | {label} | {c:.1f} | {per_run:.2f} | {run / runs[0]:.2f}x | "
+                  f"{cpu_run:.2f} | {cpu / cpus[0]:.2f}x |")  # fmt: skip
     if args.long:
-        long_log(args.estimators[0], args.long, traj, args.long_chunk)
+        long_log(args.estimators[0], args.long, args.rate, args.long_chunk, args.long_compare)
 
 
 if __name__ == "__main__":

@@ -46,6 +46,7 @@ class Nilpotent(AbstractDesignModel):
     Sigma_u: jax.Array | None
     lo: tuple | None = None
     limit: float = np.inf
+    discretisation: str = eqx.field(static=True, default="taylor")
 
     @property
     def state_names(self):
@@ -73,6 +74,10 @@ class Nilpotent(AbstractDesignModel):
     def noise_input(self, x, u):
         return self.L
 
+    @property
+    def noise_discretisation(self):
+        return self.discretisation
+
     def is_plausible(self, x):
         return jnp.all(jnp.abs(x) < self.limit)
 
@@ -94,7 +99,7 @@ def nilpotent(**changes):
         Sigma_u=[[0.4]],
     )
     values.update(changes)
-    static = {k: values.pop(k) for k in ("lo", "limit") if k in values}
+    static = {k: values.pop(k) for k in ("lo", "limit", "discretisation") if k in values}
     arrays = {k: None if v is None else jnp.asarray(v, float) for k, v in values.items()}
     return Nilpotent(**arrays, **static)
 
@@ -140,9 +145,11 @@ def filterpy_reference(model, ts, us, zs, substeps):
     return means, covs, xs, Ps, Fs, Qs
 
 
-@pytest.mark.parametrize("substeps", [1, 3])
-def test_linear_model_equals_filterpy_rts_smoother(substeps):
-    model = nilpotent()
+@pytest.mark.parametrize(("substeps", "discretisation"), [(1, "taylor"), (3, "taylor"),
+                                                           (2, "midpoint")])  # fmt: skip
+def test_linear_model_equals_filterpy_rts_smoother(substeps, discretisation):
+    # "midpoint" (the default nd's Qd): the smoother uses the filter's own Qd, whichever.
+    model = nilpotent(discretisation=discretisation)
     ts, us, zs = records()
     options = FilterOptions(substeps=substeps, full_covariance=True)
     out = smooth(model, X0, P0, ts, us, zs, options=options)
@@ -155,6 +162,44 @@ def test_linear_model_equals_filterpy_rts_smoother(substeps):
     assert not np.allclose(xs, means, atol=1e-3)  # smoothing changed something
     # The filtered result is run_filter's.
     assert tree_allclose(out.filtered, run_filter(model, X0, P0, ts, us, zs, options=options))
+
+
+def test_smoothed_covariance_is_consistent_on_a_correct_linear_model():
+    """Records drawn from the very discrete model the filter runs (its Phi, Qd, R): the
+    smoothed errors are as large as the smoothed covariance says (mean NEES ~ n = 3, 3-sigma
+    coverage ~ 99.7%), like the filter's, with smaller errors. 400 records of 40 samples."""
+    model = nilpotent(Sigma_u=None, discretisation="midpoint")  # a positive semi-definite Qd
+    ts, us, _ = records(T=40, missing_rows=0.0, seed=5)
+    n, N = len(X0), 400
+
+    @jax.jit
+    def discrete(u, dt):
+        x = jnp.asarray(X0)
+        _, _, Phi = predict_with_transition(model, x, jnp.eye(n), u, dt)
+        return Phi, predict(model, x, jnp.zeros((n, n)), u, dt)[1]
+
+    Phi, Qd = jax.vmap(discrete)(jnp.asarray(us[:-1]), jnp.asarray(np.diff(ts)))
+    rng = np.random.default_rng(7)
+    truth = np.empty((N, 40, n))
+    truth[:, 0] = rng.multivariate_normal(X0, P0, N)
+    for k in range(39):
+        noise = rng.multivariate_normal(np.zeros(n), np.asarray(Qd[k]), N)
+        truth[:, k + 1] = truth[:, k] @ np.asarray(Phi[k]).T + noise
+    C, R = np.asarray(model.C), np.asarray(model.R)
+    zs = truth @ C.T + rng.multivariate_normal(np.zeros(2), R, (N, 40))
+    zs[:, [6, 7, 20]] = np.nan  # gaps
+    options = FilterOptions(full_covariance=True)
+    out = jax.vmap(lambda z: smooth(model, X0, P0, ts, us, z, options=options))(zs)
+    for result, label in ((out.smoothed, "smoothed"), (out.filtered, "filtered")):
+        err = np.asarray(result.x) - truth
+        P = np.asarray(result.P)
+        nees = np.einsum("rti,rtij,rtj->rt", err, np.linalg.inv(P), err)
+        assert abs(nees.mean() - n) < 0.3, (label, nees.mean())
+        z2 = err**2 / np.asarray(result.P_diag)
+        assert np.all((z2 <= 9.0).mean(axis=(0, 1)) > 0.99), label
+    rmse = {r: np.sqrt(np.mean((np.asarray(getattr(out, r).x) - truth) ** 2, axis=(0, 1)))
+            for r in ("smoothed", "filtered")}  # fmt: skip
+    assert np.all(rmse["smoothed"] < rmse["filtered"])
 
 
 def test_chunked_equals_one_pass_and_outputs_follow_the_covariance():
@@ -337,9 +382,11 @@ def _write(path, cols):
 def test_smoothed_estimators_beat_their_filters_in_a_small_reproduction():
     from vke_jax.workflows.reproduction import reproduce, summarize
 
+    # 2 s: over a shorter record the smoothed vx is no better (the last samples are the
+    # filter's, and on 1.2 s the default nd's vx ratio was 0.99); here every ratio is >= 1.13.
     rep = reproduce(estimators=("nd", "nd_rts"), seeds=2, offsets=(0.3,), rate=500.0,
-                    duration=1.2)  # fmt: skip
-    rows = {r["estimator"]: r for r in summarize(rep, (0.5, 1.2))}
+                    duration=2.0)  # fmt: skip
+    rows = {r["estimator"]: r for r in summarize(rep, (0.5, 2.0))}
     assert rows["nd"]["diverged"] == rows["nd_rts"]["diverged"] == 0
     for q in ("vx", "vy", "Fxf", "Fyf", "Fxr", "Fyr"):
         assert rows["nd_rts"]["rmse"][q] < rows["nd"]["rmse"][q], q

@@ -5,8 +5,8 @@
 registers the thesis' four (`kinematic`, `ls`, `nd`, `nd_thesis`), `nd_inputs` (the ND
 filter with wheel-speed inputs, the default before the wheel speeds became states),
 `nd_static`, the ND filter with static load transfer, `ls_tuned`, the LS filter with
-honest force covariances, and `nd_rts`, `ls_rts`, the RTS smoothers of the ND and LS
-filters (`estimators.smoothed`, for records analysed offline).
+honest force covariances, and `nd_rts`, `ls_rts`, `ls_tuned_rts`, the RTS smoothers of the
+ND, LS and tuned LS filters (`estimators.smoothed`, for records analysed offline).
 
 Example:
     >>> from vke_jax import estimator_names, get_estimator
@@ -24,7 +24,7 @@ from .linear_stochastic import ls_estimator, ls_tuned_estimator
 from .nd_static import nd_static_estimator
 from .nd_thesis import nd_thesis_estimator
 from .nonlinear_deterministic import nd_estimator, nd_inputs_estimator
-from .smoothed import ls_rts_estimator, nd_rts_estimator
+from .smoothed import ls_rts_estimator, ls_tuned_rts_estimator, nd_rts_estimator
 
 # name -> estimator, or a factory of the package's own estimators, called on first use
 # (building their models at import would start JAX's backend).
@@ -119,4 +119,5 @@ _REGISTRY.update(
     ls_tuned=ls_tuned_estimator,
     nd_rts=nd_rts_estimator,
     ls_rts=ls_rts_estimator,
+    ls_tuned_rts=ls_tuned_rts_estimator,
 )

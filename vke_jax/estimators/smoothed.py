@@ -2,11 +2,11 @@
 
 A `SmoothedEstimator` wraps a `FilterEstimator`: it reads the same signals, starts from the
 same prior and reports the same quantities, but its estimates at each sample use the whole
-record (`filters.smoother.smooth`). The registry holds `nd_rts` and `ls_rts`, the smoothed
-ND and LS filters, so `reproduce`, `monte_carlo` and the plots compare them with the
-filters with no special case. Its `result` is the smoothed `FilterResult` with the full
-smoothed covariance at every sample (what the NEES needs); the innovation terms in it (NIS)
-are the filter's.
+record (`filters.smoother.smooth`). The registry holds `nd_rts`, `ls_rts` and
+`ls_tuned_rts`, the smoothed ND, LS and tuned LS filters, so `reproduce`, `monte_carlo` and
+the plots compare them with the filters with no special case. Its `result` is the
+smoothed `FilterResult` with the full smoothed covariance at every sample (what the NEES
+needs); the innovation terms in it (NIS) are the filter's.
 """
 
 import dataclasses
@@ -171,3 +171,10 @@ def ls_rts_estimator() -> SmoothedEstimator:
     from .linear_stochastic import ls_estimator
 
     return smoothed_estimator(ls_estimator(), color="tab:brown")
+
+
+def ls_tuned_rts_estimator() -> SmoothedEstimator:
+    """The registered "ls_tuned_rts": the smoothed `ls_tuned` preset (honest force std)."""
+    from .linear_stochastic import ls_tuned_estimator
+
+    return smoothed_estimator(ls_tuned_estimator(), color="tab:pink")

@@ -619,11 +619,24 @@ def step(
         (the new `FilterState`, the `StepOutput` of this sample).
     """
     options = FilterOptions() if options is None else options
+    new_state, out, _ = _step(model, state, t, u, z, options, transition=False)
+    return new_state, out
+
+
+def _step(model, state, t, u, z, options, *, transition):
+    """`step`, and its prediction (x_pred, P_pred, Phi) (Phi None unless `transition`): the
+    smoother stores them instead of predicting a second time."""
     bounds = model_bounds(model, options)
     t = jnp.asarray(t, float)
     u = jnp.asarray(u, float)
     dt = t - state.t
-    x_pred, P_pred = predict(model, state.x, state.P, state.u, dt, substeps=options.substeps)
+    if transition:
+        x_pred, P_pred, Phi = predict_with_transition(
+            model, state.x, state.P, state.u, dt, substeps=options.substeps
+        )
+    else:
+        x_pred, P_pred = predict(model, state.x, state.P, state.u, dt, substeps=options.substeps)
+        Phi = None
 
     prior = _prior_terms(model, x_pred, P_pred, z, u)
 
@@ -654,7 +667,7 @@ def step(
         x_out, P_out, t, u, state.index + 1, diverged,
         jnp.where(newly, state.index, state.diverged_index),
     )  # fmt: skip
-    return new_state, StepOutput(x_out, P_out, y, y_std, prior.info)
+    return new_state, StepOutput(x_out, P_out, y, y_std, prior.info), (x_pred, P_pred, Phi)
 
 
 def run_steps(
@@ -680,23 +693,30 @@ def run_steps(
         (the state after the last valid sample, the `FilterResult` of the T samples).
     """
     options = FilterOptions() if options is None else options
+    return _run_steps(model, state, ts, us, zs, options, valid, transition=False)[:2]
+
+
+def _run_steps(model, state, ts, us, zs, options, valid, *, transition):
+    """`run_steps`, and with `transition` each sample's prediction (x_pred (T, n), P_pred
+    (T, n, n), Phi (T, n, n): from the sample before to this one), else None."""
 
     def body(state, inp):
         t, u, z, ok = inp
-        new, out = step(model, state, t, u, z, options=options)
+        new, out, prediction = _step(model, state, t, u, z, options, transition=transition)
         if valid is not None:
             new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, state)
         emitted = (out.x, jnp.diagonal(out.P), out.P if options.full_covariance else None,
-                   out.outputs, out.outputs_std, out.info)  # fmt: skip
+                   out.outputs, out.outputs_std, out.info,
+                   prediction if transition else None)  # fmt: skip
         return new, emitted
 
     ts = jnp.asarray(ts, float)
     ok = jnp.ones(ts.shape, bool) if valid is None else jnp.asarray(valid, bool)
     sequence = (ts, jnp.asarray(us, float), jnp.asarray(zs, float), ok)
-    state, (x, P_diag, P_full, y, y_std, info) = jax.lax.scan(
+    state, (x, P_diag, P_full, y, y_std, info, prediction) = jax.lax.scan(
         jax.checkpoint(body) if options.checkpoint else body, state, sequence
     )
-    return state, FilterResult(
+    result = FilterResult(
         ts=ts,
         x=x,
         P_diag=P_diag,
@@ -711,6 +731,7 @@ def run_steps(
         diverged=state.diverged,
         diverged_index=state.diverged_index,
     )
+    return state, result, prediction
 
 
 def run_filter(

@@ -10,18 +10,22 @@ next sample:
     P^s_k = P_k + G_k (P^s_{k+1} - P_{k+1|k}) G_k^T,
 
 (x_{k+1|k}, P_{k+1|k}) the filter's prediction from sample k to k+1 and Phi_k its transition
-matrix. Both come from `ekf.predict_with_transition` on the stored filtered moments: the
-filter's own discretisation (RK4 mean; Phi the product of the substeps'
-I + A h + (A h)^2/2; Qd with the held measured input's B Sigma_u B^T dt^2), the same
-numbers the filter computed, so on a linear model this is the exact RTS smoother of the
-discrete system the filter runs. What the filter does at a sample (a missing measurement,
+matrix. The forward pass stores them as it predicts (`ekf.predict_with_transition` in the
+filter's own step): the filter's own discretisation (RK4 mean; Phi the product of the
+substeps' I + A h + (A h)^2/2; Qd with the held measured input's B Sigma_u B^T dt^2), the
+very numbers the filter used, so on a linear model this is the exact RTS smoother of the
+discrete system the filter runs, and the backward pass evaluates no dynamics (only the
+gain, the bounds and the outputs). What the filter does at a sample (a missing measurement,
 the split start, iterations, the bounds' truncation) is in its posterior, so the backward
 pass needs nothing of it; non-uniform times enter through each interval's dt.
 
 State bounds (`FilterOptions(constrain=True)`): each smoothed (x^s_k, P^s_k) is PDF-truncated
 to the model's bounds (`filters.constraints.truncate`) before the next backward step uses
 it, the same information the filter applies after its updates; the smoothed mean then lies
-inside the bounds and its variance is not larger than the untruncated one.
+inside the bounds and its variance is not larger than the untruncated one. (A Gaussian
+truncated twice shrinks twice, but the double count is not what limits the smoothed std's
+honesty: on the thesis manoeuvre the default nd's smoothed coverage is the same to 0.2%
+with the backward truncation left out; see docs/model.md, "Smoothing".)
 
 Outputs and their std are `_innovation.output_moments` of the smoothed moments, exactly as
 the filter reports its own. The innovation, S, log-likelihood and NIS of a smoothed result
@@ -29,7 +33,7 @@ are the filter's (they describe the forward pass's predictions of z).
 
 Divergence: a run that diverged at sample d is smoothed over samples 0 .. d-1 (the fixed
 interval ends there); from d on the smoothed values are the filter's held ones and the
-result says it diverged. The gain is solved in correlation form, with a tiny jitter where
+result says it diverged. The gain is solved in correlation form, with a tiny pivot where
 the predicted covariance is singular to rounding (`_gain`); a backward step whose gain is
 still not finite leaves that sample at its filtered moments and marks the result diverged
 there.
@@ -37,9 +41,14 @@ there.
 Memory: `smooth(..., chunk_size=L)` runs the forward pass in chunks of L samples keeping
 only the filter state at each chunk's start (the checkpoints), then walks the chunks
 backward, re-running each chunk's forward pass from its checkpoint to get its filtered
-moments and smoothing it; only L full covariances exist at a time. Long logs
-(`workflows.logs`) use the same pieces (`smooth_steps`) from a host loop. Everything is
-`jit`, `vmap` and `grad` friendly.
+and predicted moments and smoothing it; only 3 L full (n, n) matrices (P, P_{k|k-1}, Phi)
+exist at a time. Long logs (`workflows.logs`) use the same pieces (`smooth_steps`) from a
+host loop. Everything is `jit`, `vmap` and `grad` friendly.
+
+Cost: the one-pass form is the filter plus a backward pass without dynamics (its gain, its
+bounds and its outputs: about 0.6 of a filter step for the default nd). The checkpointed
+form runs the filter twice (a bounded memory cannot hold what the backward pass needs of
+the first pass), so it costs about 2.5 filters; `benchmarks/bench_smoother.py` measures both.
 """
 
 import dataclasses
@@ -50,7 +59,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._linalg import cho_solve_unrolled, cholesky_unrolled, symmetrize
+from .._linalg import symmetrize
 from .._types import Array, ArrayLike, Bool, Float, Int
 from ._innovation import output_moments
 from .constraints import truncate
@@ -60,9 +69,9 @@ from .ekf import (
     FilterResult,
     FilterState,
     _check_run_inputs,
+    _run_steps,
     init_state,
     model_bounds,
-    predict_with_transition,
     run_steps,
 )
 
@@ -72,7 +81,8 @@ class SmootherCarry(NamedTuple):
 
     Attributes:
         x: (n,) smoothed mean of the later sample. P: (n, n) its smoothed covariance.
-        t: () that sample's time [s].
+        x_pred, P_pred: (n,), (n, n) the filter's prediction of that sample from the one
+            before. Phi: (n, n) the transition matrix of that prediction.
         ok: () whether it is a real, smoothed sample (False after the end of the record,
             on padding and from a divergence on): the sample before is then left filtered.
         fail_index: () the first sample whose backward step failed, or `never`.
@@ -80,7 +90,9 @@ class SmootherCarry(NamedTuple):
 
     x: Float[Array, " n"]
     P: Float[Array, "n n"]
-    t: Float[Array, ""]
+    x_pred: Float[Array, " n"]
+    P_pred: Float[Array, "n n"]
+    Phi: Float[Array, "n n"]
     ok: Bool[Array, ""]
     fail_index: Int[Array, ""]
 
@@ -92,7 +104,8 @@ def end_carry(n: int, *, never: int) -> SmootherCarry:
         n: number of states. never: the `fail_index` of a backward pass that does not fail
             (e.g. the number of samples T).
     """
-    return SmootherCarry(jnp.zeros(n), jnp.eye(n), jnp.zeros(()), jnp.array(False),
+    zeros, eye = jnp.zeros(n), jnp.eye(n)
+    return SmootherCarry(zeros, eye, zeros, eye, eye, jnp.array(False),
                          jnp.array(never, jnp.int32))  # fmt: skip
 
 
@@ -111,8 +124,30 @@ class SmootherResult(eqx.Module):
     filtered: FilterResult
 
 
-# Relative jitter of the predicted correlation matrix where its Cholesky factor fails.
+# The pivot that replaces a non-positive one in the predicted correlation's factor.
 _JITTER = 1e-9
+
+
+def _solve_spd(C, M):
+    """C^-1 M for a symmetric positive semi-definite C: Gauss-Jordan elimination, no pivoting.
+
+    For a positive definite C the pivots are those of its Cholesky factorisation (squared),
+    so no pivoting is needed; column j is one vector step on the shrinking augmented matrix,
+    so the program has O(n) operations instead of a factor's and two triangular solves'
+    scalar ones: what keeps the backward pass of the 17-state LS filter cheap. A pivot
+    <= 0 (a direction without process noise whose variance the filter squeezed to
+    rounding) becomes `_JITTER` there only: a slightly shorter gain along that direction.
+    The rejected pivot never divides, so gradients stay finite.
+    """
+    n = C.shape[0]
+    A = jnp.concatenate([C, M], axis=1)
+    for j in range(n):
+        # A holds the columns j.. of C and M, eliminated in the columns before j.
+        column = A[:, 0]
+        pivot = jnp.where(column[j] > 0, column[j], _JITTER)
+        row = A[j, 1:] / pivot
+        A = (A[:, 1:] - jnp.outer(column, row)).at[j].set(row)
+    return A
 
 
 def _gain(P, P_pred, Phi):
@@ -120,28 +155,23 @@ def _gain(P, P_pred, Phi):
 
     Solved in correlation form, P_pred = D C D with D = sqrt(diag P_pred): the ND filter's
     variances span twenty orders of magnitude (a P0 of 1e6 beside a bound-squeezed lambda),
-    which C does not. Where C's Cholesky factor still fails (a direction without process
-    noise whose variance the filter has squeezed to rounding), C + `_JITTER` I is factored
-    instead: a slightly shorter gain along that direction only. The failed factor selects
-    but does not enter the result, so gradients stay finite.
+    which C does not (`_solve_spd`).
     """
     d = jnp.sqrt(jnp.maximum(jnp.diagonal(P_pred), jnp.finfo(P_pred.dtype).tiny))
     C = P_pred / (d[:, None] * d[None, :])
-    plain = jnp.all(jnp.isfinite(cholesky_unrolled(C)))
-    eye = jnp.eye(C.shape[0], dtype=C.dtype)
-    chol = cholesky_unrolled(jnp.where(plain, C, C + _JITTER * eye))
-    return (cho_solve_unrolled(chol, (Phi @ P) / d[:, None]) / d[:, None]).T
+    return (_solve_spd(C, (Phi @ P) / d[:, None]) / d[:, None]).T
 
 
-def _backward(model, options, bounds, carry, ts, us, x_f, P_f, ok, index):
+def _backward(model, options, bounds, carry, us, x_f, P_f, prediction, ok, index):
     """The RTS backward pass over one segment of filtered moments, from its end."""
 
     def body(carry, inp):
-        t, u, x, P, ok_k, k = inp
-        # Nothing later to smooth with: predict over dt = 0, so that the discarded branch
-        # stays finite (a NaN there would poison the gradient through `where`).
-        dt = jnp.where(carry.ok, carry.t - t, 0.0)
-        x_pred, P_pred, Phi = predict_with_transition(model, x, P, u, dt, substeps=options.substeps)
+        u, x, P, (x_pred_k, P_pred_k, Phi_k), ok_k, k = inp
+        # Nothing later to smooth with: the prediction over dt = 0 (x, P, I), so that the
+        # discarded branch stays finite (a NaN there would poison the gradient of `where`).
+        x_pred = jnp.where(carry.ok, carry.x_pred, x)
+        P_pred = jnp.where(carry.ok, carry.P_pred, P)
+        Phi = jnp.where(carry.ok, carry.Phi, jnp.eye(x.shape[0], dtype=x.dtype))
         G = _gain(P, P_pred, Phi)
         finite = jnp.all(jnp.isfinite(G))
         G = jnp.where(finite, G, 0.0)
@@ -156,12 +186,12 @@ def _backward(model, options, bounds, carry, ts, us, x_f, P_f, ok, index):
         P_s = jnp.where(use, P_s, P)
         y, y_std = output_moments(model, x_s, P_s, u)
         fail = jnp.where(failed, jnp.minimum(carry.fail_index, k), carry.fail_index)
-        new = SmootherCarry(x_s, P_s, t, ok_k, fail)
+        new = SmootherCarry(x_s, P_s, x_pred_k, P_pred_k, Phi_k, ok_k, fail)
         emitted = (x_s, jnp.diagonal(P_s), P_s if options.full_covariance else None, y, y_std)
         return new, emitted
 
     body = jax.checkpoint(body) if options.checkpoint else body
-    return jax.lax.scan(body, carry, (ts, us, x_f, P_f, ok, index), reverse=True)
+    return jax.lax.scan(body, carry, (us, x_f, P_f, prediction, ok, index), reverse=True)
 
 
 def smooth_steps(
@@ -199,7 +229,7 @@ def smooth_steps(
     us = jnp.asarray(us, float)
     T, n = ts.shape[0], state.x.shape[0]
     full = dataclasses.replace(options, full_covariance=True)
-    final, filtered = run_steps(model, state, ts, us, zs, options=full, valid=valid)
+    final, filtered, prediction = _run_steps(model, state, ts, us, zs, full, valid, transition=True)
     d = final.diverged_index if diverged_index is None else jnp.asarray(diverged_index)
     index = jnp.asarray(offset, jnp.int32) + jnp.arange(T, dtype=jnp.int32)
     ok = index < d
@@ -208,7 +238,7 @@ def smooth_steps(
     if carry is None:
         carry = end_carry(n, never=T)
     carry, (x, P_diag, P, y, y_std) = _backward(
-        model, options, bounds, carry, ts, us, filtered.x, filtered.P, ok, index
+        model, options, bounds, carry, us, filtered.x, filtered.P, prediction, ok, index
     )
     fail = carry.fail_index < jnp.asarray(offset, jnp.int32) + T  # failed in this segment
     smoothed = dataclasses.replace(
@@ -245,9 +275,10 @@ def smooth(
         us: (T, p) inputs at the sample times. zs: (T, m) measurements (NaN = missing).
         options: the filter's settings (default `FilterOptions()`); `full_covariance` also
             returns the smoothed and filtered P at every sample (T, n, n).
-        chunk_size: None: one forward and one backward pass (T full covariances in memory).
-            L: the checkpointed form, about L covariances in memory at a time for one more
-            forward pass (the record is padded to a multiple of L).
+        chunk_size: None: one forward and one backward pass (3 T (n, n) matrices in memory).
+            L: the checkpointed form, about 3 L (n, n) matrices in memory at a time for one
+            more forward pass (the record is cut into C = ceil(T / L) chunks of
+            ceil(T / C) <= L samples, the last one padded).
 
     Returns:
         A `SmootherResult` (smoothed, filtered).
@@ -282,9 +313,12 @@ def smooth(
     return _smooth_chunked(model, state, ts, us, zs, options, chunk_size)
 
 
-def _smooth_chunked(model, state, ts, us, zs, options, L):
+def _smooth_chunked(model, state, ts, us, zs, options, chunk_size):
     T = ts.shape[0]
-    C = -(-T // L)
+    C = -(-T // chunk_size)
+    # C equal chunks of at most chunk_size samples: fewer than C padding samples (not up
+    # to chunk_size - 1, each costing a filter and a smoother step).
+    L = -(-T // C)
     pad = C * L - T
 
     def padded(a, fill):
