@@ -344,6 +344,24 @@ def test_cli_errors(tmp_path, capsys):
     assert "unknown ['ekf']" in capsys.readouterr().err
 
 
+def test_default_device_count_is_one_per_usable_core():
+    from vke_jax.cli import build_parser
+    from vke_jax.cli.montecarlo import default_devices, set_cpu_devices, usable_cores
+
+    parse = build_parser().parse_args
+    cores = usable_cores()
+    assert default_devices(parse(["montecarlo", "--runs", "1000"])) == cores
+    assert default_devices(parse(["montecarlo", "--runs", "1"])) == 1  # no idle devices
+    coordinated = parse(["montecarlo", "--coordinator", "h:1", "--num-processes", "2",
+                         "--process-id", "0"])  # fmt: skip
+    assert default_devices(coordinated) == 1  # per process, unless --devices says
+    jax.devices()  # started: a default takes the devices there are, --devices K insists
+    have = len(jax.devices())
+    assert set_cpu_devices(have + 3, strict=False) == have
+    with pytest.raises(ValueError, match="already initialised"):
+        set_cpu_devices(have + 3)
+
+
 @pytest.mark.slow
 def test_all_estimators_small_batch():
     """kinematic, LS and ND together: every metric finite where defined, LS NEES with dof 9."""

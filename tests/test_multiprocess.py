@@ -45,7 +45,7 @@ def runs(tmp_path_factory):
     coordinator = f"127.0.0.1:{_free_port()}"
     commands = {
         # The cache turned off both ways, each with a cache folder it must leave alone.
-        "ref": (BATCH + ["--out", str(root / "ref"), "--no-compile-cache"],
+        "ref": (BATCH + ["--out", str(root / "ref"), "--no-compile-cache", "--devices", "1"],
                 {CACHE_ENV: str(root / "cache_ref")}),
         **{f"p{i}": (BATCH + ["--out", str(root / f"p{i}"), "--coordinator", coordinator,
                               "--num-processes", "2", "--process-id", str(i)],

@@ -9,6 +9,10 @@ the end (`io.staged_dir`): a failed or interrupted run leaves an existing DIR as
 Devices: `--devices K` with K > 1 on CPU sets `jax.config.update("jax_num_cpu_devices", K)`
 at the start of the command, before JAX initialises its backend (afterwards the device count
 is fixed for the life of the process; the command then says so). On a GPU host K counts GPUs.
+Without `--devices` a single process uses one device per CPU core it may run on (at most
+--runs; on an accelerator host, every accelerator up to that count): one XLA CPU device keeps
+about 1.3 of 2 cores busy, and two devices ran the ND pipeline 1.4-1.7x faster on the 2-core
+box (benchmarks/README.md). With `--coordinator` each process keeps 1 device unless told.
 
 Many hosts: start the same command on every host with `--coordinator HOST:PORT` (process
 0's address and a free port), `--num-processes N` and `--process-id I` (0..N-1), or with
@@ -51,7 +55,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--estimators", type=_names, default=("nd",),
                    help="comma-separated registered estimators, e.g. kinematic,ls,nd,nd_static "
                    "(nd)")  # fmt: skip
-    p.add_argument("--devices", type=int, default=1, help="JAX devices to shard over (1)")
+    p.add_argument("--devices", type=int, default=None,
+                   help="JAX devices to shard over (default: one per usable CPU core, at most "
+                        "--runs; 1 per process with --coordinator)")  # fmt: skip
     p.add_argument("--chunk", type=int, default=None, help="runs per chunk (64 per device)")
     p.add_argument("--keep", type=int, default=8, help="runs whose trajectories are plotted (8)")
     p.add_argument("--rate", type=float, default=1000.0, help="sensor rate [Hz] (1000)")
@@ -95,11 +101,34 @@ def _names(text: str) -> tuple[str, ...]:
     return tuple(v.strip() for v in text.split(",") if v.strip())
 
 
-def set_cpu_devices(count: int) -> None:
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # macOS, Windows
+        return max(1, os.cpu_count() or 1)
+
+
+def default_devices(args: argparse.Namespace) -> int:
+    """The device count `vke montecarlo` asks for when `--devices` is left out: one per
+    usable core, at most `--runs`; 1 per process in a multi-process run."""
+    if args.coordinator is not None:
+        return 1
+    return max(1, min(usable_cores(), args.runs))
+
+
+def set_cpu_devices(count: int, *, strict: bool = True) -> int:
     """Ask JAX for `count` CPU devices; must run before JAX initialises its backend.
 
+    Args:
+        count: the devices wanted. strict: an explicit `--devices` (an error when JAX
+            already runs with fewer); otherwise a default that takes what there is.
+
+    Returns:
+        The device count to run on (on an accelerator host: its accelerators, up to count).
+
     Raises:
-        ValueError: when the backend is already initialised with fewer devices.
+        ValueError: when strict and the backend is already initialised with fewer devices.
     """
     import jax
     from jax._src import xla_bridge
@@ -109,14 +138,19 @@ def set_cpu_devices(count: int) -> None:
     if not xla_bridge.backends_are_initialized():
         if count > 1:
             jax.config.update("jax_num_cpu_devices", count)
-        return
+        # A default of several devices: the host's accelerators, if any, are what there is
+        # (this starts the backend, so never before joining other processes: 1 there).
+        return count if strict or count == 1 else min(count, len(jax.devices()))
     have = len(jax.devices())
+    if not strict:
+        return min(count, have)
     if count > have:
         raise ValueError(
             f"--devices {count}: JAX is already initialised with {have} device(s) in this "
             "process, so no more can be added; start a fresh process (or set "
             f"XLA_FLAGS=--xla_force_host_platform_device_count={count})."
         )
+    return count
 
 
 def _batch(args):
@@ -149,7 +183,10 @@ def save_figures(result, out: str) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     """Run `vke montecarlo`."""
     # First: the device count (only possible before JAX's backend starts), then the checks.
-    set_cpu_devices(args.devices)
+    if args.devices is None:
+        devices = set_cpu_devices(default_devices(args), strict=False)
+    else:
+        devices = set_cpu_devices(args.devices)
     from ..workflows.montecarlo import distributed
 
     # Also before the backend starts: join the other processes (a no-op without them).
@@ -178,7 +215,7 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     result = monte_carlo(
         e, seeds, estimators=estimators, maneuver=maneuver, vehicle=vehicle, tire=tire,
-        devices=None if several else args.devices,  # several: every device of every process
+        devices=None if several else devices,  # several: every device of every process
         chunk_size=args.chunk, keep=args.keep, rate=args.rate, duration=args.duration,
         progress=not args.no_progress,
     )  # fmt: skip
