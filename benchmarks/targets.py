@@ -45,21 +45,9 @@ sys.path.insert(0, HERE)
 # Runs `vke` in a fresh process and reports the persistent cache's hits, misses and the
 # programs it could not write because they hold host callbacks.
 VKE = """
-import json, logging, re, sys, time
-seen = {"hit": [], "miss": [], "callbacks": []}
-class Listen(logging.Handler):
-    def emit(self, record):
-        text = record.getMessage()
-        for kind, pattern in (("hit", "Persistent compilation cache hit for '([^']+)'"),
-                              ("miss", "PERSISTENT COMPILATION CACHE MISS for '([^']+)'"),
-                              ("callbacks", "Not writing persistent cache entry for '([^']+)' "
-                                            "because it uses host callbacks")):
-            m = re.match(pattern, text)
-            if m:
-                seen[kind].append(m.group(1))
-log = logging.getLogger("jax._src.compiler")
-log.setLevel(logging.DEBUG)
-log.addHandler(Listen())
+import json, sys
+from vke_jax.compilation_cache import watch_cache_events
+seen = watch_cache_events()
 from vke_jax.cli import main
 rc = main(sys.argv[1:])
 print("CACHE " + json.dumps({"rc": rc, **seen}))

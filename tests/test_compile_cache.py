@@ -36,19 +36,9 @@ PIPELINE = "jit_monte_carlo_chunk"  # the compiled module's name (program.execut
 
 # Runs `vke` in a fresh process and reports the persistent-cache hits and misses by module.
 SCRIPT = """
-import json, logging, re, sys
-seen = {"hit": [], "miss": []}
-class Listen(logging.Handler):
-    def emit(self, record):
-        text = record.getMessage()
-        for kind, pattern in (("hit", "Persistent compilation cache hit for '([^']+)'"),
-                              ("miss", "PERSISTENT COMPILATION CACHE MISS for '([^']+)'")):
-            m = re.match(pattern, text)
-            if m:
-                seen[kind].append(m.group(1))
-log = logging.getLogger("jax._src.compiler")
-log.setLevel(logging.DEBUG)
-log.addHandler(Listen())
+import json, sys
+from vke_jax.compilation_cache import watch_cache_events
+seen = watch_cache_events()
 from vke_jax.cli import main
 rc = main(sys.argv[1:])
 print("CACHE " + json.dumps({"rc": rc, **seen}))

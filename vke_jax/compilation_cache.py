@@ -10,7 +10,9 @@ The CLI (`cli_compilation_cache`) uses `default_cache_dir()` unless `--no-compil
 is given or `VKE_JAX_NO_CACHE=1` is set; in Python, call `enable_compilation_cache()`.
 """
 
+import logging
 import os
+import re
 import warnings
 
 import jax
@@ -79,3 +81,41 @@ def cli_compilation_cache(disabled: bool = False) -> str | None:
             stacklevel=2,
         )
         return None
+
+
+# What JAX's compiler logs (at DEBUG) about the persistent cache, by event.
+_CACHE_EVENTS = {
+    "hit": re.compile("Persistent compilation cache hit for '([^']+)'"),
+    "miss": re.compile("PERSISTENT COMPILATION CACHE MISS for '([^']+)'"),
+    "callbacks": re.compile(
+        "Not writing persistent cache entry for '([^']+)' because it uses host callbacks"
+    ),
+}
+
+
+def watch_cache_events() -> dict[str, list[str]]:
+    """Record the persistent cache's events in this process from now on.
+
+    Returns:
+        {"hit": [...], "miss": [...], "callbacks": [...]}: the names of the compiled
+        modules (e.g. "jit_monte_carlo_chunk") loaded from the cache, compiled because
+        they were not in it, and left out of it for holding host callbacks; the lists
+        grow as programs compile.
+
+    Example:
+        >>> sorted(watch_cache_events())
+        ['callbacks', 'hit', 'miss']
+    """
+    seen: dict[str, list[str]] = {kind: [] for kind in _CACHE_EVENTS}
+
+    class _Listen(logging.Handler):
+        def emit(self, record):
+            text = record.getMessage()
+            for kind, pattern in _CACHE_EVENTS.items():
+                if m := pattern.match(text):
+                    seen[kind].append(m.group(1))
+
+    log = logging.getLogger("jax._src.compiler")
+    log.setLevel(logging.DEBUG)
+    log.addHandler(_Listen())
+    return seen
