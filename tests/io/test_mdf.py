@@ -153,7 +153,9 @@ def test_rate_option_makes_a_coarser_grid(mdf_log, record):
     np.testing.assert_allclose(table, ref.table, rtol=1e-12, atol=1e-12)
 
 
-def test_smoothing_an_mdf_log_equals_smoothing_the_resampled_si_csv(mdf_log, resampled_csv, nd_runs):
+def test_smoothing_an_mdf_log_equals_smoothing_the_resampled_si_csv(
+    mdf_log, resampled_csv, nd_runs
+):
     outs = [str(mdf_log["dir"] / f"nd_rts_{k}.csv") for k in ("mdf", "resampled")]
     assert main(["estimate", "--log", mdf_log["path"], "--channels", mdf_log["map"],
                  "--smooth", "--keep-filtered", "--out", outs[0]]) == 0  # fmt: skip

@@ -4,8 +4,9 @@ The registered "nd" is the consistent ND filter: the wheel speeds are states mea
 their noise (`NDWheelStateModel`, errors in variables) with the process noise
 `DEFAULT_ND_Q` (docs/model.md, "Honest uncertainty"), and the robust start
 `DEFAULT_ND_OPTIONS` (docs/model.md, "Robust ND start"), from the thesis' x0 and
-P0 = 1e6 I with the suspension states' physical prior `DEFAULT_ND_SUSPENSION_P0`. "nd_inputs" is the previous default: the thesis' 8-state model with the measured
-wheel speeds as inputs (`input_nd_model`: their noise in the innovation covariance, a lambda
+P0 = 1e6 I with the suspension states' physical prior `DEFAULT_ND_SUSPENSION_P0`.
+"nd_inputs" is the previous default: the thesis' 8-state model with the measured wheel
+speeds as inputs (`input_nd_model`: their noise in the innovation covariance, a lambda
 random walk `DEFAULT_ND_Q_LAMBDA`), accurate but with a covariance many times too small.
 `THESIS_ND_OPTIONS` with `thesis_nd_model()` is the plain one-update-per-sample EKF that the
 thesis' discrete equivalent would be (`estimators.nd_thesis`).
