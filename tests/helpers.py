@@ -59,3 +59,12 @@ class ScalarModel(AbstractDesignModel):
 
     def measurement_noise(self):
         return jnp.eye(1)
+
+
+def read_csv_table(path) -> tuple[list[str], np.ndarray]:
+    """(header, (rows, columns) float array) of a CSV the package wrote; empty cells are NaN."""
+    import csv
+
+    with open(path, newline="") as handle:
+        rows = list(csv.reader(handle))
+    return rows[0], np.array([[float(v) if v else np.nan for v in r] for r in rows[1:]])

@@ -1,10 +1,9 @@
 """`vke estimate`: a simulated noisy log round trip (CSV -> estimates), chunking, errors."""
 
-import csv
-
 import jax
 import numpy as np
 import pytest
+from helpers import read_csv_table
 
 from vke_jax import BurckhardtParams, ThesisManeuver, VehicleParams, sample_sensors, simulate
 from vke_jax.cli import main
@@ -15,13 +14,6 @@ from vke_jax.io import save_filter_params, write_csv
 from vke_jax.workflows.logs import estimate, output_columns
 
 HELD_DELTA_ROWS = (100, 900, 1700)
-
-
-def _read(path):
-    with open(path, newline="") as handle:
-        rows = list(csv.reader(handle))
-    data = np.array([[float(v) if v else np.nan for v in r] for r in rows[1:]])
-    return rows[0], data
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +50,7 @@ def log(tmp_path_factory):
 def nd_cli(log):
     out = log["path"].replace(".csv", "_nd.csv")
     rc = main(["estimate", "--log", log["path"], "--out", out, "--chunk", "1000", "--plot"])
-    header, data = _read(out)
+    header, data = read_csv_table(out)
     return {"rc": rc, "header": header, "data": data, "out": out}
 
 
@@ -114,7 +106,7 @@ def test_pandas_dataframe(log, nd_cli):
 def test_ls_and_kinematic(log, tmp_path):
     out = str(tmp_path / "ls.csv")
     assert main(["estimate", "--log", log["path"], "--filter", "ls", "--out", out]) == 0
-    header, data = _read(out)
+    header, data = read_csv_table(out)
     assert header == list(output_columns("ls"))
     # vx, vy are unobservable in the LS model: their std is empty (NaN), not the prior's.
     unobservable = [header.index(c) for c in ("vx_std", "vy_std")]
@@ -122,7 +114,7 @@ def test_ls_and_kinematic(log, tmp_path):
     assert np.all(np.isfinite(np.delete(data, unobservable, axis=1)))
     out = str(tmp_path / "kin.csv")
     assert main(["estimate", "--log", log["path"], "--filter", "kinematic", "--out", out]) == 0
-    header, data = _read(out)
+    header, data = read_csv_table(out)
     assert np.isnan(data[:, header.index("vx_std")]).all()
     assert np.isfinite(data[:, header.index("vx")]).all()
 

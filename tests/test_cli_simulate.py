@@ -1,9 +1,8 @@
 """`vke simulate`: the CSV contract (columns, rows, times) and errors."""
 
-import csv
-
 import numpy as np
 import pytest
+from helpers import read_csv_table
 
 from vke_jax.cli import main
 
@@ -14,16 +13,10 @@ TRUE_COLUMNS = [
 MEASURED_COLUMNS = ["r_meas", "omega_f_meas", "omega_r_meas", "ax_meas", "ay_meas"]
 
 
-def _read(path):
-    with open(path, newline="") as handle:
-        rows = list(csv.reader(handle))
-    return rows[0], np.array(rows[1:], dtype=float)
-
-
 def test_writes_the_contracted_columns(tmp_path, capsys):
     out = tmp_path / "run.csv"
     assert main(["simulate", "--out", str(out), "--rate", "100"]) == 0
-    header, data = _read(out)
+    header, data = read_csv_table(out)
     assert header == TRUE_COLUMNS
     assert data.shape == (301, 19)
     assert data[0, 0] == 0.0 and data[-1, 0] == 3.0
@@ -40,9 +33,9 @@ def test_writes_the_contracted_columns(tmp_path, capsys):
 def test_noisy_adds_the_measured_columns(tmp_path):
     out = tmp_path / "noisy.csv"
     assert main(["simulate", "--out", str(out), "--rate", "100", "--noisy", "--seed", "3"]) == 0
-    header, data = _read(out)
+    header, data = read_csv_table(out)
     assert header == TRUE_COLUMNS + MEASURED_COLUMNS
-    assert data.shape == (301, 24)
+    assert data.shape == (301, 24) and np.all(np.isfinite(data))
     measured = data[:, 19:]
     truth = data[:, [TRUE_COLUMNS.index(c) for c in ("r", "omega_f", "omega_r")]]
     assert np.all(measured[:, :3] != truth)
@@ -52,9 +45,9 @@ def test_noisy_adds_the_measured_columns(tmp_path):
 def test_default_rate_is_1000_hz(tmp_path):
     out = tmp_path / "default.csv"
     assert main(["simulate", "--out", str(out)]) == 0
-    header, data = _read(out)
+    header, data = read_csv_table(out)
     assert header == TRUE_COLUMNS
-    assert data.shape == (3001, 19)
+    assert data.shape == (3001, 19) and np.all(np.isfinite(data))
     assert data[0, 0] == 0.0 and data[-1, 0] == 3.0
 
 

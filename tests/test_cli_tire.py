@@ -1,29 +1,24 @@
 """`--tire FILE.tir` on the command line: the plant's tyres, and clear errors."""
 
-import csv
 import pathlib
 
 import numpy as np
 import pytest
+from helpers import read_csv_table
 
 from vke_jax.cli import main
 
 TIR = str(pathlib.Path(__file__).parent / "data" / "mf61_all_coefficients.tir")
 
 
-def _read(path):
-    with open(path, newline="") as handle:
-        rows = list(csv.reader(handle))
-    return rows[0], np.array(rows[1:], dtype=float)
-
-
 def test_simulate_with_per_axle_tires(tmp_path, capsys):
     args = ["simulate", "--rate", "100", "--duration", "0.3", "--no-compile-cache"]
     assert main([*args, "--out", str(tmp_path / "b.csv")]) == 0
     assert main([*args, "--tire-front", TIR, "--out", str(tmp_path / "f.csv")]) == 0
-    header, burck = _read(tmp_path / "b.csv")
-    _, front = _read(tmp_path / "f.csv")
+    header, burck = read_csv_table(tmp_path / "b.csv")
+    _, front = read_csv_table(tmp_path / "f.csv")
     assert front.shape == burck.shape == (31, 19) and np.all(np.isfinite(front))
+    assert np.all(np.isfinite(burck))
     i, j = header.index("Fyf"), header.index("Fyr")
     # Only the front axle's tyre changed; the rear's law is Burckhardt's at t = 0 (same state).
     assert abs(front[5, i] - burck[5, i]) > 10.0

@@ -1,6 +1,5 @@
 """`vke estimate` on a raw CAN log (.asc written by python-can) decoded with a DBC."""
 
-import csv
 import json
 
 import numpy as np
@@ -11,6 +10,7 @@ pytest.importorskip("can")
 pytest.importorskip("pint")
 
 from conftest import resampled_columns, write_can  # noqa: E402
+from helpers import read_csv_table  # noqa: E402
 
 from vke_jax.estimators import get_estimator  # noqa: E402
 
@@ -20,17 +20,11 @@ from vke_jax.cli import main  # noqa: E402
 from vke_jax.workflows.logs import estimate  # noqa: E402
 
 
-def _read(path):
-    with open(path, newline="") as handle:
-        rows = list(csv.reader(handle))
-    return rows[0], np.array([[float(v) if v else np.nan for v in r] for r in rows[1:]])
-
-
 def test_kinematic_on_can_equals_the_resampled_si_columns(can_log, record):
     out = str(can_log["dir"] / "kin.csv")
     assert main(["estimate", "--log", can_log["asc"], "--dbc", can_log["dbc"], "--channels",
                  can_log["map"], "--filter", "kinematic", "--out", out]) == 0  # fmt: skip
-    header, table = _read(out)
+    header, table = read_csv_table(out)
     assert table.shape[0] == 201  # the 100 Hz grid of 2 s (the fastest frames)
     ref = estimate(resampled_columns(record, KINEMATIC_INPUTS, grid_every=2), estimator="kinematic")
     # ASC stores times to 1 us and the DBC scales values to 1e-6 deg, deg/s, km/h: the
@@ -50,7 +44,7 @@ def test_other_can_formats_read_the_same_frames(suffix, can_log, record, tmp_pat
     for log, out in zip((can_log["asc"], other["asc"]), outs, strict=True):
         assert main(["estimate", "--log", log, "--dbc", can_log["dbc"], "--channels",
                      can_log["map"], "--filter", "kinematic", "--out", out]) == 0  # fmt: skip
-    (_, a), (_, b) = _read(outs[0]), _read(outs[1])
+    (_, a), (_, b) = read_csv_table(outs[0]), read_csv_table(outs[1])
     # .asc keeps times to 1 us and python-can's MDF4 bus logging in float32 (0.01 s reads
     # back as 0.00999999, 1.9 us off at 2 s): the grids agree to 2 us. Through the wheel
     # speeds interpolated at those times (about 0.6 rad/s per 50 Hz frame) that is up to

@@ -12,7 +12,6 @@ Two comparisons with SI CSV logs of the same record:
   after the start transient (t >= 0.5 s, the thesis' window).
 """
 
-import csv
 import json
 import os
 
@@ -23,6 +22,7 @@ pytest.importorskip("asammdf")
 pytest.importorskip("pint")
 
 from conftest import RATE, resampled_columns  # noqa: E402
+from helpers import read_csv_table  # noqa: E402
 
 from vke_jax.estimators import estimator_names, get_estimator  # noqa: E402
 
@@ -30,12 +30,6 @@ KINEMATIC_INPUTS = get_estimator("kinematic").input_names
 
 from vke_jax.cli import main  # noqa: E402
 from vke_jax.workflows.logs import output_columns  # noqa: E402
-
-
-def _read(path):
-    with open(path, newline="") as handle:
-        rows = list(csv.reader(handle))
-    return rows[0], np.array([[float(v) if v else np.nan for v in r] for r in rows[1:]])
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +40,7 @@ def nd_runs(mdf_log, resampled_csv):
               out["mdf"], "--plot"]),
         main(["estimate", "--log", resampled_csv, "--out", out["resampled"]]),
     )  # fmt: skip
-    return {"rc": rc, "out": out, **{k: _read(p) for k, p in out.items()}}
+    return {"rc": rc, "out": out, **{k: read_csv_table(p) for k, p in out.items()}}
 
 
 def test_nd_on_mdf_equals_the_resampled_si_csv(nd_runs, record):
@@ -78,7 +72,7 @@ def test_input_interpolation_is_within_its_accuracy_of_the_full_rate_csv(mdf_log
     assert main(["estimate", "--log", mdf_log["path"], "--channels", mdf_log["map"],
                  "--filter", name, "--out", outs[0]]) == 0  # fmt: skip
     assert main(["estimate", "--log", si_csv, "--filter", name, "--out", outs[1]]) == 0
-    (h, a), (_, b) = _read(outs[0]), _read(outs[1])
+    (h, a), (_, b) = read_csv_table(outs[0]), read_csv_table(outs[1])
     window = a[:, 0] >= 0.5
     # Measured (nd_inputs, t >= 0.5 s): vx 0.0029, vy 0.0011 m/s, r 1.4e-4 rad/s, forces
     # <= 154 N, lam 0.0043, each under 0.6 of the filter's own sigma except Fyf (50 N, whose
@@ -124,7 +118,7 @@ def test_kinematic_outputs_in_three_formats(mdf_log, record):
     for out in outs:
         assert main(["estimate", "--log", mdf_log["path"], "--channels", mdf_log["map"],
                      "--filter", "kinematic", "--out", out]) == 0  # fmt: skip
-    header, table = _read(outs[0])
+    header, table = read_csv_table(outs[0])
     from vke_jax.io.readers import open_log
 
     for out in outs[1:]:
@@ -145,7 +139,7 @@ def test_rate_option_makes_a_coarser_grid(mdf_log, record):
     out = str(mdf_log["dir"] / "kin100.csv")
     assert main(["estimate", "--log", mdf_log["path"], "--channels", mdf_log["map"],
                  "--filter", "kinematic", "--rate", "100", "--out", out]) == 0  # fmt: skip
-    _, table = _read(out)
+    _, table = read_csv_table(out)
     assert table.shape[0] == 201
     from vke_jax.workflows.logs import estimate
 
@@ -161,7 +155,7 @@ def test_smoothing_an_mdf_log_equals_smoothing_the_resampled_si_csv(
                  "--smooth", "--keep-filtered", "--out", outs[0]]) == 0  # fmt: skip
     assert main(["estimate", "--log", resampled_csv, "--smooth", "--keep-filtered",
                  "--out", outs[1]]) == 0  # fmt: skip
-    (h1, a), (h2, b) = _read(outs[0]), _read(outs[1])
+    (h1, a), (h2, b) = read_csv_table(outs[0]), read_csv_table(outs[1])
     assert h1 == h2 == list(output_columns("nd", keep_filtered=True))
     np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-8)
     # the _filt columns are the filter's run on the same file, the others differ from it
