@@ -62,7 +62,7 @@ def test_what_an_estimator_knows():
     assert ls.signal_names == ("delta", "Tb", "r", "omega_f", "omega_r", "ax", "ay")
     assert kin.signal_names == ("delta", "omega_f", "omega_r", "r") and kin.model is None
     assert ls.nees_states == (0, 1, 2, 3, 4, 5, 8, 11, 14) and ls.nis_dof == 5
-    assert nd.nees_states == tuple(range(10)) and nd.nis_dof == 5 and nd.has_lambda
+    assert nd.nees_states == tuple(range(12)) and nd.nis_dof == 5 and nd.has_lambda
     inputs = vk.get_estimator("nd_inputs")
     assert inputs.signal_names == nd.signal_names and inputs.nis_dof == 3
     assert inputs.nees_states == tuple(range(8))
@@ -88,7 +88,7 @@ def test_user_estimator_in_monte_carlo(registered):
     summary = result.summary()
     assert list(summary) == ["nd", "nd_slow_lambda"]
     mine = summary["nd_slow_lambda"]
-    assert mine["diverged"] == 0 and mine["nees_dof"] == 10 and mine["nis_dof"] == 5
+    assert mine["diverged"] == 0 and mine["nees_dof"] == 12 and mine["nis_dof"] == 5
     assert all(np.isfinite(v) for v in mine["rmse_mean"].values())
     assert mine["rmse_mean"] != summary["nd"]["rmse_mean"]  # another filter, other numbers
 

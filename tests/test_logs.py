@@ -6,7 +6,7 @@ import equinox as eqx
 import numpy as np
 import pytest
 
-from vke_jax.estimators import get_estimator
+from vke_jax.estimators import LOG_PRIOR_VAR, get_estimator
 from vke_jax.io import write_csv
 from vke_jax.workflows.logs import (
     MIN_ROWS,
@@ -187,13 +187,13 @@ def test_estimator_object_name_and_filter_alias():
 
 
 def test_divergence_is_nan_from_the_first_diverged_row_across_chunks(tmp_path):
-    # Absurd lateral accelerations from row 30 on: the ND filter's state stays in its
-    # physical range after the first such update and leaves it at the second (row 31), in
-    # the second of three 25-row chunks (the last one padded); the rows from there are NaN.
+    # Absurd lateral accelerations from row 30 on: the ND filter's state leaves its physical
+    # range at the first such update (row 30), in the second of three 25-row chunks (the
+    # last one padded); the rows from there are NaN.
     cols = _good(60)
     cols["ay"][30:] = 1e4
     ref = estimate(cols)
-    d = 31
+    d = 30
     assert ref.diverged_row == d
     assert np.isnan(ref.table[d:, 1:-1]).all() and np.isfinite(ref.table[:d]).all()
     assert (ref.column("fit_ok")[d:] == 0).all()  # diverged rows do not fit
@@ -216,9 +216,11 @@ def test_columns_and_initial_state():
     assert len(output_columns("ls")) == 16 and output_columns("ls")[-1] == "fit_ok"
     nd = eqx.tree_at(lambda e: e.model.vehicle.Rw, get_estimator("nd"), 0.3)
     x0, P0 = nd.log_prior({"omega_f": 70.0, "omega_r": 80.0, "r": 0.1})
-    # nd: the wheel speeds are states (7, 8), started at the first row's.
-    np.testing.assert_allclose(x0, [22.5, 0, 0.1, 0, 0, 0, 0, 70.0, 80.0, 1.0])
-    assert P0.shape == (10, 10) and P0[0, 0] == 1.0 and P0[7, 7] == 1.0
+    # nd: the wheel speeds are states (7, 8), started at the first row's; the wheel torques
+    # (10, 11) at 0 with their own prior variance.
+    np.testing.assert_allclose(x0, [22.5, 0, 0.1, 0, 0, 0, 0, 70.0, 80.0, 1.0, 0.0, 0.0])
+    assert P0.shape == (12, 12) and P0[0, 0] == 1.0 and P0[7, 7] == 1.0
+    assert P0[10, 10] == P0[11, 11] == LOG_PRIOR_VAR["torque"]
     inputs = eqx.tree_at(lambda e: e.model.vehicle.Rw, get_estimator("nd_inputs"), 0.3)
     x0, P0 = inputs.log_prior({"omega_f": 70.0, "omega_r": 80.0, "r": 0.1})
     np.testing.assert_allclose(x0, [22.5, 0, 0.1, 0, 0, 0, 0, 1.0])

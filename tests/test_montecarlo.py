@@ -113,7 +113,8 @@ def test_result_shapes_and_summary(base):
     summary = base.summary()["nd"]
     assert summary["diverged"] == 0 and summary["nonfinite"] == 0
     lo, hi = summary["nees_bounds"]
-    assert 0 < lo < 8 < hi  # dof 8 for the 8 ND states
+    # dof: the 12 ND states with a truth (all of them: the wheel torques' is -Kb Tb, ...)
+    assert summary["nees_dof"] == 12 and 0 < lo < 12 < hi
     assert np.isfinite(summary["anees"]) and np.isfinite(summary["anis"])
 
 
@@ -368,8 +369,8 @@ def test_all_estimators_small_batch():
     result = monte_carlo([0.1, 0.5], estimators=("kinematic", "ls", "nd"), keep=1,
                          progress=False)  # fmt: skip
     summary = result.summary()
-    assert summary["ls"]["nees_dof"] == 9 and summary["nd"]["nees_dof"] == 8
-    assert summary["ls"]["nis_dof"] == 5 and summary["nd"]["nis_dof"] == 3
+    assert summary["ls"]["nees_dof"] == 9 and summary["nd"]["nees_dof"] == 12
+    assert summary["ls"]["nis_dof"] == 5 and summary["nd"]["nis_dof"] == 5
     assert summary["kinematic"]["anees"] is None
     assert set(summary["kinematic"]["rmse_mean"]) == {"vx", "vy"}
     for name in ("ls", "nd"):

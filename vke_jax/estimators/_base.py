@@ -32,6 +32,7 @@ from ..filters.continuous import ContinuousOptions, ContinuousStats, run_continu
 from ..filters.ekf import AbstractDesignModel, FilterOptions, FilterResult, run_filter
 from ..filters.ekf import select_signals as _select
 from ..filters.models._record import sensor_record
+from ..vehicle.params import VehicleParams
 from ..vehicle.plant import FORCE_NAMES, STATE_NAMES, Trajectory
 
 # The plant's suspension states: their prior variance has its own setting (the thesis'
@@ -39,7 +40,7 @@ from ..vehicle.plant import FORCE_NAMES, STATE_NAMES, Trajectory
 SUSPENSION_STATES = ("z_s", "z_s_dot", "theta", "theta_dot")
 # Prior variances of a log start (SI units squared): see `FilterEstimator.log_prior`.
 LOG_PRIOR_VAR = {"vx": 1.0, "vy": 1.0, "r": 0.01, "lam": 1.0, "omega": 1.0,
-                 "suspension": 1.0, "force": 1e6}  # fmt: skip
+                 "suspension": 1.0, "force": 1e6, "torque": 1e6}  # fmt: skip
 THESIS_P0 = 1e6
 THESIS_LAMBDA0 = 1.1
 
@@ -78,16 +79,30 @@ def record_signals(traj: Trajectory, z: Float[Array, "T 5"]) -> dict[str, Float[
     return sensor_record(traj.inputs[:, 0], traj.inputs[:, 1], z)
 
 
-def plant_truth(traj: Trajectory) -> dict[str, Float[Array, " T"]]:
+# The net torques on the front and rear wheel that a design model may carry as states.
+TORQUE_NAMES = ("tau_f", "tau_r")
+
+
+def plant_truth(
+    traj: Trajectory, vehicle: VehicleParams | None = None
+) -> dict[str, Float[Array, " T"]]:
     """The true value of every named quantity of a trajectory.
+
+    Args:
+        traj: a simulated trajectory.
+        vehicle: the plant's parameters, for the brake split Kb (default `VehicleParams()`).
 
     Returns:
         {name: (T,)} for the plant states (vx, vy, r, omega_f, omega_r, z_s, theta,
-        z_s_dot, theta_dot), the tire forces (Fxf, Fyf, Fxr, Fyr) and lambda ("lam").
+        z_s_dot, theta_dot), the tire forces (Fxf, Fyf, Fxr, Fyr), lambda ("lam") and the
+        net wheel torques ("tau_f" = -Kb Tb, "tau_r" = -(1 - Kb) Tb) [N m].
     """
+    Kb = (VehicleParams() if vehicle is None else vehicle).Kb
     truth = {n: traj.states[:, i] for i, n in enumerate(STATE_NAMES)}
     truth.update({n: traj.forces[:, i] for i, n in enumerate(FORCE_NAMES)})
     truth["lam"] = traj.lam
+    truth["tau_f"] = -Kb * traj.inputs[:, 1]
+    truth["tau_r"] = -(1.0 - Kb) * traj.inputs[:, 1]
     return truth
 
 
@@ -236,7 +251,7 @@ class FilterEstimator(AbstractEstimator):
         >>> nd = get_estimator("nd")
         >>> slow = nd.replace(name="nd_slow", model=default_nd_model(q_lambda=1e-4))
         >>> slow.name, slow.reported[:3], len(slow.nees_states)
-        ('nd_slow', ('vx', 'vy', 'r'), 10)
+        ('nd_slow', ('vx', 'vy', 'r'), 12)
     """
 
     name: str = eqx.field(static=True)
@@ -272,7 +287,7 @@ class FilterEstimator(AbstractEstimator):
 
     @property
     def nees_states(self):
-        truth = (*STATE_NAMES, *FORCE_NAMES, "lam")
+        truth = (*STATE_NAMES, *FORCE_NAMES, *TORQUE_NAMES, "lam")
         return tuple(i for i, n in enumerate(self.model.state_names) if n in truth)
 
     @property
@@ -280,7 +295,7 @@ class FilterEstimator(AbstractEstimator):
         return len(self.model.measurement_names)
 
     def truth_states(self, traj):
-        truth = plant_truth(traj)
+        truth = plant_truth(traj, getattr(self.model, "vehicle", None))
         names = self.model.state_names
         return jnp.stack([truth[names[i]] for i in self.nees_states], axis=-1)
 
@@ -353,6 +368,7 @@ class FilterEstimator(AbstractEstimator):
         var_suspension: float | None = None,
         var_omega: float = LOG_PRIOR_VAR["omega"],
         var_force: float = LOG_PRIOR_VAR["force"],
+        var_torque: float = LOG_PRIOR_VAR["torque"],
     ) -> tuple[np.ndarray, np.ndarray]:
         """The prior of a log from its first row, by state name.
 
@@ -360,7 +376,8 @@ class FilterEstimator(AbstractEstimator):
         lam = lam0, omega_f and omega_r the first row's, every other state 0. P0 diagonal:
         var_vx, var_vy, var_r, var_lam, var_omega (wheel speeds), var_suspension
         (z_s, z_s_dot, theta, theta_dot; default the estimator's `suspension_P0`, else
-        `LOG_PRIOR_VAR["suspension"]`), var_force (every other state: the LS force chains).
+        `LOG_PRIOR_VAR["suspension"]`), var_torque (the wheel torques tau_f, tau_r, mean
+        0), var_force (every other state: the LS force chains).
 
         Args:
             first_row: {signal: value} of the first row (omega_f, omega_r, r).
@@ -391,7 +408,7 @@ class FilterEstimator(AbstractEstimator):
             var_suspension = LOG_PRIOR_VAR["suspension"] if own is None else float(own)
         mean = {"vx": vx, "vy": vy0, "r": r, "lam": lam0, "omega_f": wf, "omega_r": wr}
         var = {"vx": var_vx, "vy": var_vy, "r": var_r, "lam": var_lam, "omega_f": var_omega,
-               "omega_r": var_omega,
+               "omega_r": var_omega, **dict.fromkeys(TORQUE_NAMES, var_torque),
                **dict.fromkeys(SUSPENSION_STATES, var_suspension)}  # fmt: skip
         x0 = np.array([mean.get(n, 0.0) for n in names], float)
         P0 = np.diag([var.get(n, var_force) for n in names]).astype(float)

@@ -1,7 +1,8 @@
 """The nonlinear deterministic (ND) EKF as an estimator, with the robust default settings.
 
 The registered "nd" is the consistent ND filter: the wheel speeds are states measured with
-their noise (`NDWheelStateModel`, errors in variables) with the process noise
+their noise and driven by the tire forces and unknown wheel torques (`NDWheelStateModel`,
+errors in variables), with the process noise
 `DEFAULT_ND_Q` (docs/model.md, "Honest uncertainty"), and the robust start
 `DEFAULT_ND_OPTIONS` (docs/model.md, "Robust ND start"), from the thesis' x0 and
 P0 = 1e6 I with the suspension states' physical prior `DEFAULT_ND_SUSPENSION_P0`.
@@ -35,15 +36,16 @@ THESIS_ND_OPTIONS = FilterOptions()
 # ("nd_inputs", "nd_static"; the thesis uses 0).
 DEFAULT_ND_Q_LAMBDA = 0.01
 # Process-noise spectral density of the default ND filter ("nd", `NDWheelStateModel`), per
-# state [SI units squared per second]: white noise on vx, vy and r (the body equations' model
-# error), a trace on the suspension states (their variance would otherwise decay to a
-# denormal: the damped suspension forgets its start), the wheel-slip changes the ND model
-# cannot explain without the brake torque, and lambda's random walk. Chosen by a grid over
-# the thesis manoeuvre and refined with `vke tune --loss nees` (docs/model.md, "Honest
-# uncertainty", gives the provenance).
-DEFAULT_ND_Q = {"vx": 3e-5, "vy": 3e-4, "r": 1e-6, "z_s": 1e-6, "z_s_dot": 1e-4,
-                "theta": 1e-6, "theta_dot": 1e-4, "omega_f": 15.0, "omega_r": 15.0,
-                "lam": 1.0}  # fmt: skip
+# state [SI units squared per second]: a little white noise on vx, vy and r (the body
+# equations' model error), a trace on the suspension states (their variance would otherwise
+# decay to a denormal: the damped suspension forgets its start), none on the wheel speeds
+# (they follow the tire forces and the wheel torques), lambda's random walk, and the wheel
+# torques' random walk (the brake and drive torques the ND filter does not know). Chosen by
+# a grid over the thesis manoeuvre, the step steer, the sine with dwell and the friction
+# step (docs/model.md, "Honest uncertainty", gives the provenance).
+DEFAULT_ND_Q = {"vx": 3e-6, "vy": 1.5e-5, "r": 1e-6, "z_s": 1e-8, "z_s_dot": 1e-7,
+                "theta": 1e-8, "theta_dot": 1e-7, "omega_f": 0.0, "omega_r": 0.0,
+                "lam": 0.2, "tau_f": 3e5, "tau_r": 3e5}  # fmt: skip
 # Prior variance of the suspension states (z_s, z_s_dot, theta, theta_dot) of the default ND
 # filter [m^2, m^2/s^2, rad^2, rad^2/s^2]: a car driving normally (std 3 cm of heave, 1.8 deg
 # of pitch, 3 cm/s and 1.8 deg/s of their rates). With the thesis' 1e6 (only the bounds
@@ -60,15 +62,16 @@ CONTINUOUS_ND_SUSPENSION_P0 = 1.0
 
 
 def default_nd_model(**kwargs) -> NDWheelStateModel:
-    """The default ND design model: wheel speeds as states, process noise `DEFAULT_ND_Q`.
+    """The default ND design model: wheel speeds and torques as states, process noise
+    `DEFAULT_ND_Q`.
 
     Args:
-        **kwargs: keywords of `NDWheelStateModel` (Q, q_lambda, q_wheel, R, tire, ...).
+        **kwargs: keywords of `NDWheelStateModel` (Q, q_lambda, q_torque, R, tire, ...).
 
     Example:
         >>> model = default_nd_model(q_lambda=0.1)
-        >>> float(model.Q[9, 9]), float(model.Q[7, 7])
-        (0.1, 15.0)
+        >>> float(model.Q[9, 9]), float(model.Q[10, 10])
+        (0.1, 300000.0)
     """
     kwargs.setdefault("Q", tuple(DEFAULT_ND_Q[n] for n in WHEEL_STATE_NAMES))
     return NDWheelStateModel(**kwargs)
@@ -92,8 +95,9 @@ def thesis_nd_model(**kwargs) -> NonlinearDeterministicModel:
 
 
 DESCRIPTION = (
-    "10-state ND EKF with the wheel speeds as states measured with their noise and a process "
-    "noise tuned for consistency; thesis x0 and P0 = 1e6 I (the suspension states: 1e-3, a "
+    "12-state ND EKF with the wheel speeds as states measured with their noise, spun by the "
+    "tire forces and the unknown wheel torques (random walks), and a process noise tuned for "
+    "consistency; thesis x0 and P0 = 1e6 I (the suspension states: 1e-3, a "
     "car driving normally) with the robust start: split first updates, the suspension "
     "states' and lambda's physical bounds applied by PDF truncation; "
     "in continuous mode the bounds become a prior variance of 1 on the suspension states"

@@ -1,4 +1,4 @@
-"""The ND design model with the wheel speeds as states (errors in variables, 10 states).
+"""The ND design model with the wheel speeds as states (errors in variables, 12 states).
 
 The thesis' ND model (`nonlinear_deterministic`) takes the measured wheel speeds as exact
 inputs. Its tire forces are then functions of the wheel-speed noise, and the same noisy
@@ -9,12 +9,15 @@ uncertainty"). Here the true wheel speeds are states, measured with their sensor
 every noise source is in P, the forces' std is exact to first order, and the accelerometers
 refine the wheel speeds (the force they measure pins the slip).
 
-State x = [vx, vy, r, z_s, z_s_dot, theta, theta_dot, omega_f, omega_r, lam] in
-[m/s, m/s, rad/s, m, m/s, rad, rad/s, rad/s, rad/s, -]; input u = [delta] (no brake torque);
-measurements [omega_f, omega_r, r, ax, ay] (the order of a log's columns). The first eight
-states follow the ND model's physics (`nd_dynamics`). The ND filter has no brake torque, so
-the wheels follow the car: omega_dot = vx_dot / Rw, and the wheel slip's changes (a brake
-applied or released) are the process noise on omega_f, omega_r.
+State x = [vx, vy, r, z_s, z_s_dot, theta, theta_dot, omega_f, omega_r, lam, tau_f, tau_r]
+in [m/s, m/s, rad/s, m, m/s, rad, rad/s, rad/s, rad/s, -, N m, N m]; input u = [delta] (no
+brake torque); measurements [omega_f, omega_r, r, ax, ay] (the order of a log's columns).
+The first eight states follow the ND model's physics (`nd_dynamics`). The wheels spin by
+the plant's own law, Iw omega_dot = -Rw Fx + tau (eqs (4)-(5)), with the net torque tau on
+each wheel (drive minus brake; the thesis' -Kb Tb, -(1 - Kb) Tb) unknown to the ND filter
+and estimated as a random walk: a brake applied or released is a change of tau, and between
+such changes the wheel speeds follow the tire forces exactly (a locked wheel spinning up
+after the release included), which a random walk on omega itself could not.
 """
 
 import jax.numpy as jnp
@@ -28,7 +31,7 @@ from ...vehicle.tire import TireParams
 from ..ekf import AbstractDesignModel
 from .nonlinear_deterministic import (
     ND_OUTPUT_NAMES,
-    nd_dynamics,
+    nd_body_derivatives,
     nd_is_plausible,
     nd_state_bounds,
     nd_terms,
@@ -36,36 +39,43 @@ from .nonlinear_deterministic import (
 
 WHEEL_STATE_NAMES = (
     "vx", "vy", "r", "z_s", "z_s_dot", "theta", "theta_dot", "omega_f", "omega_r", "lam",
+    "tau_f", "tau_r",
 )  # fmt: skip
 WHEEL_MEASUREMENT_NAMES = ("omega_f", "omega_r", "r", "ax", "ay")
 # Rows of the 5-sensor vector [r, omega_f, omega_r, ax, ay] in the measurement order above.
 _SENSOR_ROWS = (1, 2, 0, 3, 4)
 _BODY = slice(0, 7)
 _WHEELS = slice(7, 9)
+_LAMBDA = 9
+_TORQUES = slice(10, 12)
+# |tau| beyond this [N m] is no car's wheel torque: a diverged filter.
+_MAX_TORQUE = 1e5
 
 
 class NDWheelStateModel(AbstractDesignModel):
-    """The ND model with the wheel speeds as states measured with their noise (10 states).
+    """The ND model with the wheel speeds as states measured with their noise and the wheel
+    torques as random walks (12 states).
 
     Attributes:
         vehicle, tire: the parameters the filter believes (default: the true ones).
-        Q: (10, 10) process-noise spectral density, in the state order above.
+        Q: (12, 12) process-noise spectral density, in the state order above.
         R: (5, 5) per-sample covariance of [omega_f, omega_r, r, ax, ay] (default the
             thesis' sensor noise, `DEFAULT_R0`).
 
     Args:
-        Q: (10, 10), (10,) diagonal or a scalar; default 0 except the shortcuts below.
+        Q: (12, 12), (12,) diagonal or a scalar; default 0 except the shortcuts below.
         q_velocity: white-noise intensity on vx and vy [(m/s)^2/s] (model error of the body
             equations: the tire curve, the load transfer).
         q_yaw_rate: on r [(rad/s)^2/s].
-        q_wheel: on omega_f and omega_r [(rad/s)^2/s] (the slip changes the car's
-            acceleration does not explain).
+        q_wheel: on omega_f and omega_r [(rad/s)^2/s] (wheel-dynamics model error).
         q_lambda: random-walk intensity of lambda [1/s].
+        q_torque: random-walk intensity of tau_f and tau_r [(N m)^2/s] (how fast the
+            driver's brake and drive torques change).
 
     Example:
-        >>> model = NDWheelStateModel(q_wheel=30.0, q_lambda=0.1)
+        >>> model = NDWheelStateModel(q_torque=3e5, q_lambda=0.1)
         >>> len(model.state_names), model.measurement_names[:2]
-        (10, ('omega_f', 'omega_r'))
+        (12, ('omega_f', 'omega_r'))
     """
 
     vehicle: VehicleParams
@@ -83,16 +93,17 @@ class NDWheelStateModel(AbstractDesignModel):
         q_yaw_rate: ScalarLike | None = None,
         q_wheel: ScalarLike | None = None,
         q_lambda: ScalarLike | None = None,
+        q_torque: ScalarLike | None = None,
         R=tuple(DEFAULT_R0[i] for i in _SENSOR_ROWS),
     ):
         self.vehicle = VehicleParams() if vehicle is None else vehicle
         self.tire = BurckhardtParams() if tire is None else tire
-        Q = as_noise_density(Q, 10)
+        Q = as_noise_density(Q, 12)
         for indices, value in (((0, 1), q_velocity), ((2,), q_yaw_rate), ((7, 8), q_wheel),
-                               ((9,), q_lambda)):  # fmt: skip
+                               ((9,), q_lambda), ((10, 11), q_torque)):  # fmt: skip
             if value is not None:
                 Q = Q.at[indices, indices].set(value)
-        self.Q = as_covariance(Q, 10, "Q", definite=False)
+        self.Q = as_covariance(Q, 12, "Q", definite=False)
         self.R = as_covariance(R, 5, "R")
 
     @property
@@ -113,16 +124,19 @@ class NDWheelStateModel(AbstractDesignModel):
 
     def _nd(self, x, u):
         """The 8-state ND model's state and input [delta, omega_f, omega_r] at x, u."""
-        return jnp.concatenate([x[_BODY], x[9:]]), jnp.stack([u[0], x[7], x[8]])
+        return jnp.concatenate([x[_BODY], x[_LAMBDA : _LAMBDA + 1]]), jnp.stack([u[0], x[7], x[8]])
 
-    def forces(self, x: Float[Array, " 10"], u: Float[Array, " 1"]) -> tuple:
+    def forces(self, x: Float[Array, " 12"], u: Float[Array, " 1"]) -> tuple:
         """The tire forces (Fxf, Fyf, Fxr, Fyr) [N] at state x and input u."""
         return nd_terms(*self._nd(x, u), self.vehicle, self.tire)[2]
 
     def dynamics(self, x, u):
-        body = nd_dynamics(*self._nd(x, u), self.vehicle, self.tire)
-        wheel = body[0] / self.vehicle.Rw
-        return jnp.concatenate([body[_BODY], jnp.stack([wheel, wheel]), body[7:]])
+        nd_x, nd_u = self._nd(x, u)
+        Sf, Sr, forces = nd_terms(nd_x, nd_u, self.vehicle, self.tire)
+        body = nd_body_derivatives(nd_x, nd_u[0], Sf, Sr, forces, self.vehicle)
+        p = self.vehicle
+        wheels = (-p.Rw * jnp.stack([forces[0], forces[2]]) + x[_TORQUES]) / p.Iw
+        return jnp.concatenate([body, wheels, jnp.zeros(3, x.dtype)])
 
     def measurement(self, x, u):
         _, _, _, ax, ay = planar_accelerations(
@@ -132,8 +146,8 @@ class NDWheelStateModel(AbstractDesignModel):
 
     @property
     def noise_discretisation(self):
-        # vx, with little noise, is coupled to the noisy wheel speeds through the slip: the
-        # Taylor Qd is indefinite there at 200 Hz and below.
+        # vx, with little noise, is coupled to the noisy wheel torques through the wheel
+        # speeds and the slip: the Taylor Qd can be indefinite there at low sample rates.
         return "midpoint"
 
     def process_noise(self):
@@ -143,14 +157,17 @@ class NDWheelStateModel(AbstractDesignModel):
         return self.R
 
     def outputs(self, x, u):
-        return jnp.stack([x[0], x[1], x[2], *self.forces(x, u), x[9]])
+        return jnp.stack([x[0], x[1], x[2], *self.forces(x, u), x[_LAMBDA]])
 
     def is_plausible(self, x):
-        return nd_is_plausible(self._nd(x, jnp.zeros(1, x.dtype))[0]) & jnp.all(
-            jnp.abs(x[_WHEELS]) < 1e4
+        return (
+            nd_is_plausible(self._nd(x, jnp.zeros(1, x.dtype))[0])
+            & jnp.all(jnp.abs(x[_WHEELS]) < 1e4)
+            & jnp.all(jnp.abs(x[_TORQUES]) < _MAX_TORQUE)
         )
 
     def state_bounds(self):
         lo, hi = nd_state_bounds()
         free = np.full(2, np.inf)
-        return np.concatenate([lo[:7], -free, lo[7:]]), np.concatenate([hi[:7], free, hi[7:]])
+        return (np.concatenate([lo[:7], -free, lo[7:], -free]),
+                np.concatenate([hi[:7], free, hi[7:], free]))  # fmt: skip

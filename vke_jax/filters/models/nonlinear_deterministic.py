@@ -183,9 +183,19 @@ def nd_terms(x, u, vehicle: VehicleParams, tire: TireParams):
 def nd_dynamics(x, u, vehicle: VehicleParams, tire: TireParams) -> Float[Array, " 8"]:
     """x_dot (8,) of the ND model (lambda_dot = 0) at state x (8,) and input u (3,)."""
     Sf, Sr, forces = nd_terms(x, u, vehicle, tire)
-    vx_dot, vy_dot, r_dot, _, _ = planar_accelerations(x[0], x[1], x[2], u[0], forces, vehicle)
-    zs_ddot, theta_ddot = heave_pitch_accelerations(Sf, Sr, u[0], forces, vehicle)
-    return jnp.stack([vx_dot, vy_dot, r_dot, x[4], zs_ddot, x[6], theta_ddot, jnp.zeros_like(x[7])])
+    body = nd_body_derivatives(x, u[0], Sf, Sr, forces, vehicle)
+    return jnp.concatenate([body, jnp.zeros_like(x[7:])])
+
+
+def nd_body_derivatives(
+    x, delta, Sf, Sr, forces: tuple, vehicle: VehicleParams
+) -> Float[Array, " 7"]:
+    """d/dt of [vx, vy, r, z_s, z_s_dot, theta, theta_dot] (7,) at the ND state x (8,),
+    steer delta [rad], suspension forces Sf, Sr [N] and tire forces (Fxf, Fyf, Fxr, Fyr) [N]
+    (`nd_terms`)."""
+    vx_dot, vy_dot, r_dot, _, _ = planar_accelerations(x[0], x[1], x[2], delta, forces, vehicle)
+    zs_ddot, theta_ddot = heave_pitch_accelerations(Sf, Sr, delta, forces, vehicle)
+    return jnp.stack([vx_dot, vy_dot, r_dot, x[4], zs_ddot, x[6], theta_ddot])
 
 
 def nd_is_plausible(x) -> Array:
