@@ -70,6 +70,19 @@ def test_what_an_estimator_knows():
     assert vk.get_estimator("nd_static").nees_states == (0, 1, 2, 3)
 
 
+def test_at_interval_gives_the_stiff_wheels_sub_steps_of_at_most_1_ms():
+    nd, ls = vk.get_estimator("nd"), vk.get_estimator("ls")
+    assert nd.model.max_step == 1e-3 and ls.model.max_step is None
+    assert nd.at_interval(1e-3) is nd and nd.options.substeps == 1
+    assert nd.at_interval(1.0 / RATE).options.substeps == 5
+    assert nd.at_interval(0.01).options.substeps == 10
+    assert nd.at_interval(0.0101).options.substeps == 11
+    assert nd.at_interval(float("nan")) is nd and ls.at_interval(0.01) is ls
+    smoothed = vk.get_estimator("nd_rts").at_interval(0.01)
+    assert smoothed.filter.options.substeps == 10 and smoothed.name == "nd_rts"
+    assert vk.get_estimator("kinematic").at_interval(0.01).name == "kinematic"
+
+
 def test_the_thesis_priors_by_state_name(record):
     traj, _ = record
     nd, ls = vk.get_estimator("nd_inputs"), vk.get_estimator("ls")

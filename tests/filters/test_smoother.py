@@ -344,7 +344,8 @@ def test_log_smoothing_in_chunks_equals_the_smoother(nd_record, tmp_path):
     log["ay"][7:9] = np.nan  # a gap
     out = vk.estimate(log, estimator="nd", chunk_size=11, smooth=True, keep_filtered=True)
     plain = vk.estimate(log, estimator="nd", chunk_size=11)
-    est = vk.get_estimator("nd")
+    # The log runner gives the filter the sub-steps of the log's sample interval.
+    est = vk.get_estimator("nd").at_interval(float(np.median(np.diff(log["t"]))))
     us, zs = est.select_signals(log)
     ref = est.as_run(smooth(est.model, out.x0, out.P0, log["t"], us, zs,
                             options=est.options).smoothed)  # fmt: skip

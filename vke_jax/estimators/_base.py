@@ -189,6 +189,12 @@ class AbstractEstimator(eqx.Module):
         """The prior (x0, P0) of a log from its first row (NumPy); (None, None) without a
         model. `start` are overrides (vx0, vy0, r0, lam0, var_*)."""
 
+    def at_interval(self, dt: float) -> "AbstractEstimator":
+        """This estimator set up for records sampled every dt [s] (a host float): a filter
+        whose design model has a `max_step` gets enough prediction sub-steps; any other
+        estimator is returned as it is."""
+        return self
+
     def truth_states(self, traj: Trajectory) -> Float[Array, "T k"]:
         """The plant's truth of the `nees_states`, (T, k)."""
         raise NotImplementedError(f"{type(self).__name__} has no states with a truth.")
@@ -293,6 +299,15 @@ class FilterEstimator(AbstractEstimator):
     @property
     def nis_dof(self):
         return len(self.model.measurement_names)
+
+    def at_interval(self, dt):
+        step = self.model.max_step
+        if step is None or not (math.isfinite(dt) and dt > 0):
+            return self
+        substeps = max(self.options.substeps, math.ceil(dt / step - 1e-9))
+        if substeps == self.options.substeps:
+            return self
+        return self.replace(options=dataclasses.replace(self.options, substeps=substeps))
 
     def truth_states(self, traj):
         truth = plant_truth(traj, getattr(self.model, "vehicle", None))

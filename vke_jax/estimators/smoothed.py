@@ -125,6 +125,11 @@ class SmoothedEstimator(AbstractEstimator):
         """The `EstimatorRun` of a (smoothed) filter result, as the filter maps it."""
         return self.filter.as_run(result)
 
+    def at_interval(self, dt: float) -> "SmoothedEstimator":
+        """The smoother of `filter.at_interval(dt)` (the same sub-steps both ways)."""
+        inner = self.filter.at_interval(dt)
+        return self if inner is self.filter else dataclasses.replace(self, filter=inner)
+
     def replace(self, **changes) -> "SmoothedEstimator":
         """A copy with fields changed: its own (`name`, `label`, `color`, `description`,
         `chunk_size`, `filter`) here, every other (`model`, `options`, `lam0`, ...) in the

@@ -98,6 +98,13 @@ class AbstractDesignModel(eqx.Module):
         return None
 
     @property
+    def max_step(self) -> float | None:
+        """The longest prediction sub-step [s] at which the model's dynamics stay accurate
+        (stiff dynamics), or None for no limit (static). `FilterEstimator.at_interval`
+        raises `FilterOptions.substeps` to keep each sub-step within it."""
+        return None
+
+    @property
     def noise_discretisation(self) -> str:
         """How the core discretises the process noise over a (sub)step h (static):
 

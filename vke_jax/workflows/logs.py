@@ -195,6 +195,10 @@ class _Validator:
         self.last_t = None
         self.last_input = {c: math.nan for c in self.inputs}
         self.rows = 0
+        # The largest of the blocks' median sample intervals [s] (NaN before two rows): the
+        # interval the filter's prediction sub-steps are set for (`at_interval`); a median,
+        # so that a gap in the logging does not multiply the cost of the whole log.
+        self.interval = math.nan
 
     def block(self, cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         start = self.rows
@@ -234,6 +238,9 @@ class _Validator:
             out[c] = x
         if self.check_units:
             self._units(out, start)
+        steps = np.diff(t if self.last_t is None else np.concatenate([[self.last_t], t]))
+        if steps.size:
+            self.interval = float(np.fmax(self.interval, np.median(steps)))
         self.last_t = float(t[-1])
         self.rows += len(t)
         return out
@@ -588,6 +595,7 @@ def estimate(
     validator = _Validator(est.input_names, Rw=_wheel_radius(est), check_units=check_units,
                            where=lambda i: f"row {i}")  # fmt: skip
     cols = validator.block(cols)
+    est = est.at_interval(validator.interval)
     first = {c: cols[c][0] for c in needed}
     x0, P0 = _start(est, first, x0, P0, start)
     T = len(cols["t"])
@@ -683,6 +691,7 @@ def estimate_csv(
                 held_blocks = None  # a long log: read again, memory stays one block
     rows = validator.rows
     _too_few(rows, f"log file {path!r}")
+    est = est.at_interval(validator.interval)
     x0, P0 = _start(est, first, x0, P0, start)
     keep_every = max(1, rows // 20_000) if keep_every is None else int(keep_every)
     validator = _Validator(est.input_names, Rw=Rw, check_units=False, where=where)

@@ -173,7 +173,7 @@ def reproduce(
         >>> rep.estimate["kinematic"].shape
         (1, 1, 301, 7)
     """
-    estimators = get_estimators(estimators)
+    estimators = tuple(est.at_interval(1.0 / rate) for est in get_estimators(estimators))
     if seeds < 1:
         raise ValueError(f"seeds must be >= 1, got {seeds}.")
     if len(offsets) == 0:

@@ -50,6 +50,11 @@ _LAMBDA = 9
 _TORQUES = slice(10, 12)
 # |tau| beyond this [N m] is no car's wheel torque: a diverged filter.
 _MAX_TORQUE = 1e5
+# The longest prediction sub-step [s]: in the linear slip range the wheel spin is stiff,
+# rate Rw^2 C_kappa / (Iw vx) ~ 6200 / vx per second on a dry road, and one RK4 step is
+# stable below h * rate = 2.8: 1 ms keeps it so above ~2.2 m/s. At 100 Hz with one step per
+# sample the vx RMSE at 8 m/s was 8x that with four (docs/model.md, "Honest uncertainty").
+ND_WHEEL_MAX_STEP = 1e-3
 
 
 class NDWheelStateModel(AbstractDesignModel):
@@ -143,6 +148,10 @@ class NDWheelStateModel(AbstractDesignModel):
             x[0], x[1], x[2], u[0], self.forces(x, u), self.vehicle
         )
         return jnp.stack([x[7], x[8], x[2], ax, ay])
+
+    @property
+    def max_step(self):
+        return ND_WHEEL_MAX_STEP
 
     @property
     def noise_discretisation(self):

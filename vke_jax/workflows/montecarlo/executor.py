@@ -117,6 +117,7 @@ def monte_carlo(
         keep=keep, runs=e.shape[0], window=window, rate=rate, duration=duration,
         lam_tolerance=lam_tolerance, R0=R0, converge_band=converge_band,
     )  # fmt: skip
+    ests = tuple(est.at_interval(1.0 / float(rate)) for est in ests)
     batch = _batch.describe_batch(
         e, seed, ests, maneuver=maneuver, batched_maneuver=batched_maneuver, vehicle=vehicle,
         tire=tire, vx0=vx0, dispersion=dispersion, key=key,

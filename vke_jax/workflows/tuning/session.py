@@ -188,6 +188,7 @@ def run_tuning(
     plant_tire = tire if plant_tire is None else plant_tire
     _, train, test = tuning_batches(train_seeds, test_seeds, e, rate, duration, tire=plant_tire,
                                     vehicle=vehicle)  # fmt: skip
+    est = est.at_interval(1.0 / float(rate))  # the sub-steps of the records' rate
     loss_fn = make_loss(loss, est, scales=scales, dof=nll["dof"],
                         wheel_speed_smoothing=nll["wheel_speed_smoothing"])  # fmt: skip
     # Arrays traced, other leaves (an int setting of a model) static; Python floats made
