@@ -85,7 +85,7 @@ class NDWheelStateModel(AbstractDesignModel):
 
     vehicle: VehicleParams
     tire: TireParams
-    Q: Float[Array, "10 10"]
+    Q: Float[Array, "12 12"]
     R: Float[Array, "5 5"]
 
     def __init__(
