@@ -12,9 +12,10 @@ shared machine the process's CPU time (also printed) is the steadier one.
 to end) through
 `vke_jax.estimate(..., smooth=True)`'s chunked host loop and prints the peak RSS of the
 process (`resource.getrusage`), which must stay bounded (target <= 2 GiB at N = 10^6);
-`--long-compare` then also times `vke_jax.estimate` without smoothing on the same log (the
-log path's forward pass is the filter itself, so its extra cost is one more forward pass and
-the backward pass).
+`--long-compare` then also times `vke_jax.estimate` without smoothing on the same log, the
+two alternating over `--repeats` - 1 rounds after compiling (the log path's forward pass is
+the filter itself, which also writes its moments to a temporary file; the extra cost is
+that and the backward pass).
 
 Run:  python benchmarks/bench_smoother.py [--duration 3] [--batch 16] [--repeats 3]
       [--estimators nd ls] [--chunk 500] [--long 1000000 [--long-compare]]
@@ -85,7 +86,7 @@ def programs(est, traj, chunk):
     return out
 
 
-def long_log(est_name, rows, rate, chunk, compare):
+def long_log(est_name, rows, rate, chunk, compare, repeats):
     # A 10 s sine-with-dwell record repeated end to end: it starts and ends driving straight
     # at about the same speed, so the seams are small steps the filter rides through (the
     # thesis manoeuvre ends 5 m/s slower than it starts, and the filter diverges at a seam).
@@ -100,26 +101,29 @@ def long_log(est_name, rows, rate, chunk, compare):
     for k, v in signals.items():
         log[k] = np.tile(v, reps)[:rows]
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    walls = {}
-    for smoothing in (True, False) if compare else (True,):
-        start = time.perf_counter()
+
+    def run(smoothing):
+        start, cpu = time.perf_counter(), cpu_seconds()
         out = vk.estimate(log, estimator=est_name, chunk_size=chunk, smooth=smoothing)
-        walls[smoothing] = time.perf_counter() - start
-        if smoothing:
-            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-            diverged = out.diverged_row
-            if compare:  # the timed filter run below compiles nothing new
-                start = time.perf_counter()
-                out = vk.estimate(log, estimator=est_name, chunk_size=chunk, smooth=True)
-                walls[smoothing] = time.perf_counter() - start
-    wall = walls[True]
-    print(f"long log: {rows} rows, {est_name} smoothed in chunks of {chunk}: {wall:.1f} s "
-          f"({rows / wall:.0f} rows/s), diverged row {diverged}; peak RSS "
-          f"{peak:.2f} GiB (before the log: {before:.2f} GiB)")  # fmt: skip
+        return out, time.perf_counter() - start, cpu_seconds() - cpu
+
+    out, wall, cpu = run(True)  # compiles (the smoother's programs hold the filter's)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     if compare:
-        # Both after compiling (the smoother's programs hold the filter's).
-        print(f"long log: the filter alone {walls[False]:.1f} s; smoothed / filter "
-              f"{wall / walls[False]:.2f}x")  # fmt: skip
+        # After compiling, the two alternating (a shared machine's load hits them alike).
+        best = {True: [np.inf, np.inf], False: [np.inf, np.inf]}
+        for _ in range(max(repeats - 1, 1)):
+            for smoothing in (True, False):
+                _, w, c = run(smoothing)
+                best[smoothing] = [min(best[smoothing][0], w), min(best[smoothing][1], c)]
+        (wall, cpu), (filter_wall, filter_cpu) = best[True], best[False]
+    print(f"long log: {rows} rows, {est_name} smoothed in chunks of {chunk}: {wall:.1f} s "
+          f"({rows / wall:.0f} rows/s, CPU {cpu:.1f} s), diverged row {out.diverged_row}; "
+          f"peak RSS {peak:.2f} GiB (before the log: {before:.2f} GiB)")  # fmt: skip
+    if compare:
+        print(f"long log: the filter alone {filter_wall:.1f} s (CPU {filter_cpu:.1f} s); "
+              f"smoothed / filter {wall / filter_wall:.2f}x wall, {cpu / filter_cpu:.2f}x "
+              "CPU")  # fmt: skip
 
 
 def main():
@@ -153,7 +157,8 @@ def main():
             print(f"| {name} | {label} | {c:.1f} | {per_run:.2f} | {run / runs[0]:.2f}x | "
                   f"{cpu_run:.2f} | {cpu / cpus[0]:.2f}x |")  # fmt: skip
     if args.long:
-        long_log(args.estimators[0], args.long, args.rate, args.long_chunk, args.long_compare)
+        long_log(args.estimators[0], args.long, args.rate, args.long_chunk, args.long_compare,
+                 args.repeats)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -29,13 +29,16 @@ def default_cache_dir() -> str:
     return os.path.join(base, "vke_jax", "xla")
 
 
-def enable_compilation_cache(directory: str | None = None, min_compile_time_s: float = 1.0) -> str:
+def enable_compilation_cache(directory: str | None = None, min_compile_time_s: float = 0.0) -> str:
     """Store compiled XLA programs in `directory` and reuse them in later processes.
 
     Args:
         directory: cache folder (created); default `default_cache_dir()`.
         min_compile_time_s: only programs that took at least this long to compile are
-            stored [s], >= 0 (small ones are faster to recompile than to look up).
+            stored [s], >= 0. The default 0 stores every program. JAX's own default is 1 s,
+            but a warm `vke reproduce` then still compiles about 110 small eager
+            operations at ~30 ms each. Loading them from the cache is cheaper: 12.7 s
+            instead of 15.3 s on the 2-core box, for 1.3 MB of cache.
 
     Returns:
         The cache directory.

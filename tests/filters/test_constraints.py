@@ -46,6 +46,16 @@ def test_mean_hundreds_of_sigma_outside_gives_the_bound_not_nan():
     assert jnp.isfinite(jax.grad(lambda mu: moments(mu, 1.0, -1.0, 1.0)[0])(300.0))
 
 
+@pytest.mark.parametrize("inside", [3.0, 30.0, 38.0, 41.0, 45.0, 300.0])
+def test_a_mean_far_inside_a_one_sided_bound_is_left_as_it_is(inside):
+    # A mean `inside` sigma above a lower bound (and below an upper one): nothing to cut.
+    for mean, lo, hi in ((inside, 0.0, np.inf), (-inside, -np.inf, 0.0)):
+        m, v = moments(*(jnp.asarray(a, float) for a in (mean, 1.0, lo, hi)))
+        ref = scipy.stats.truncnorm(lo - mean, hi - mean, loc=mean, scale=1.0)
+        np.testing.assert_allclose(float(m), ref.mean(), rtol=1e-12)
+        np.testing.assert_allclose(float(v), 1.0 if inside > 30 else ref.var(), rtol=1e-9)
+
+
 def test_unbounded_and_far_bounds_change_nothing():
     x = jnp.array([0.3, -1.0])
     P = jnp.array([[0.04, 0.01], [0.01, 0.09]])

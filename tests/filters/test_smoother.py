@@ -6,6 +6,8 @@ and `rts_smoother`, fed the filter's own Phi and Qd per interval, are the exact 
 """
 
 import dataclasses
+import os
+import tempfile
 
 import equinox as eqx
 import jax
@@ -22,10 +24,13 @@ from vke_jax.filters.continuous import ContinuousOptions
 from vke_jax.filters.ekf import (
     AbstractDesignModel,
     FilterOptions,
+    _run_steps,
+    init_state,
     predict,
     predict_with_transition,
     run_filter,
 )
+from vke_jax.filters.smoother import FilterMoments, smooth_moments
 from vke_jax.filters.smoother import smooth as _smooth
 
 TOL = 1e-9
@@ -216,6 +221,32 @@ def test_chunked_equals_one_pass_and_outputs_follow_the_covariance():
     assert bool(jnp.all(sm.P_diag <= one.filtered.P_diag + 1e-12))
 
 
+def test_outputs_after_the_backward_scan_equal_those_in_it():
+    """`smooth_moments(outputs_in_scan=False)` (the log path's: the outputs batched over
+    time after the scan) gives the scan's numbers, bounds and a divergence included."""
+    ts, us, zs = records(T=30, missing_rows=0.2, seed=4)
+    zs = zs - 1.5
+    zs[22, 0] = 1e4  # diverges there
+    model = nilpotent(lo=(0.0, -np.inf, -np.inf), limit=50.0)
+    options = FilterOptions(constrain=True, full_covariance=True)
+    state = init_state(X0, P0, ts[0], us[0], never=len(ts))
+    args = (jnp.asarray(ts), jnp.asarray(us), jnp.asarray(zs))
+    final, filtered, prediction = _run_steps(model, state, *args, options, None, transition=True)
+    assert int(final.diverged_index) == 22
+    moments = FilterMoments(filtered.x, filtered.P, *prediction)
+
+    @jax.jit
+    def both(moments):
+        return [smooth_moments(model, moments, us, options=options, outputs_in_scan=inside,
+                               diverged_index=final.diverged_index)
+                for inside in (True, False)]  # fmt: skip
+
+    in_scan, after = both(moments)
+    assert tree_allclose(after, in_scan)
+    ref = smooth(model, X0, P0, ts, us, zs, options=options).smoothed
+    assert tree_allclose(in_scan[1][0], ref.x) and tree_allclose(in_scan[1][4], ref.outputs_std)
+
+
 def test_missing_samples_equal_removed_samples():
     """Gaps (every entry missing) vs. the record without those rows. Exact because with
     A^3 = 0, A G = 0 (noise on a and c... only where it does not propagate) and a constant
@@ -337,6 +368,20 @@ def test_nd_smoother_options_and_estimator_errors(nd_record):
 # ------------------------------------------------------------------ logs (vke estimate --smooth)
 
 
+def _equals_the_one_pass_smoother(out, name, log):
+    """Assert that the smoothed estimate columns of `out` (a `LogEstimate` of `log` by the
+    estimator `name`) equal the one-pass smoother's; return its run."""
+    # The log runner gives the filter the sub-steps of the log's sample interval.
+    est = vk.get_estimator(name).at_interval(float(np.median(np.diff(log["t"]))))
+    us, zs = est.select_signals(log)
+    ref = est.as_run(smooth(est.model, out.x0, out.P0, log["t"], us, zs,
+                            options=est.options).smoothed)  # fmt: skip
+    for i, column in enumerate(vk.ESTIMATE_NAMES):
+        assert tree_allclose(out.column(column), ref.estimate[:, i], 1e-8, 1e-10), column
+        assert tree_allclose(out.column(f"{column}_std"), ref.std[:, i], 1e-8, 1e-10), column
+    return ref
+
+
 def test_log_smoothing_in_chunks_equals_the_smoother(nd_record, tmp_path):
     traj, z = nd_record
     signals = {k: np.array(v) for k, v in record_signals(traj, z).items()}
@@ -344,14 +389,8 @@ def test_log_smoothing_in_chunks_equals_the_smoother(nd_record, tmp_path):
     log["ay"][7:9] = np.nan  # a gap
     out = vk.estimate(log, estimator="nd", chunk_size=11, smooth=True, keep_filtered=True)
     plain = vk.estimate(log, estimator="nd", chunk_size=11)
-    # The log runner gives the filter the sub-steps of the log's sample interval.
-    est = vk.get_estimator("nd").at_interval(float(np.median(np.diff(log["t"]))))
-    us, zs = est.select_signals(log)
-    ref = est.as_run(smooth(est.model, out.x0, out.P0, log["t"], us, zs,
-                            options=est.options).smoothed)  # fmt: skip
-    for i, name in enumerate(vk.ESTIMATE_NAMES):
-        assert tree_allclose(out.column(name), ref.estimate[:, i], 1e-8, 1e-10), name
-        assert tree_allclose(out.column(f"{name}_std"), ref.std[:, i], 1e-8, 1e-10), name
+    ref = _equals_the_one_pass_smoother(out, "nd", log)
+    for name in vk.ESTIMATE_NAMES:
         assert tree_allclose(out.column(f"{name}_filt"), plain.column(name)), name
     assert tree_allclose(out.column("lam"), ref.lam, 1e-8, 1e-10)
     assert tree_allclose(out.column("lam_std_filt"), plain.column("lam_std"))
@@ -369,6 +408,58 @@ def test_log_smoothing_in_chunks_equals_the_smoother(nd_record, tmp_path):
         vk.estimate(log, estimator="nd", keep_filtered=True)
     with pytest.raises(ValueError, match="no filter to smooth"):
         vk.estimate(log, estimator="kinematic", smooth=True)
+
+
+def test_log_smoothing_across_blocks_and_pieces(monkeypatch, tmp_path):
+    """A log longer than the runner's pieces (`logs.PIECE` rows) in blocks that are not a
+    multiple of them: the smoothed columns equal the one-block run's and the one-pass
+    smoother's, the filtered columns and fit_ok are the filter's own (the same numbers), and
+    the temporary store of moments is gone afterwards, also after an error."""
+    from vke_jax.workflows import logs
+
+    traj = vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.ThesisManeuver(),
+                       rate=500.0, duration=4.4)  # fmt: skip
+    z = vk.sample_sensors(traj, key=jax.random.key(2))
+    log = {"t": np.asarray(traj.ts), **{k: np.array(v) for k, v in record_signals(traj, z).items()}}
+    T = len(log["t"])
+    assert T > logs.PIECE
+    log["ax"][100:103] = np.nan
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where the store goes
+    blocks = vk.estimate(log, estimator="ls", chunk_size=1500, smooth=True, keep_filtered=True)
+    whole = vk.estimate(log, estimator="ls", smooth=True)
+    plain = vk.estimate(log, estimator="ls", chunk_size=1500)
+    assert os.listdir(tmp_path) == []
+    k = len(plain.columns)
+    assert np.array_equal(blocks.table[:, :k], whole.table, equal_nan=True)
+    assert np.array_equal(blocks.table[:, k:], plain.table[:, [plain.columns.index(c[:-5])
+                          for c in blocks.columns[k:]]], equal_nan=True)  # fmt: skip
+    assert np.array_equal(blocks.column("fit_ok"), plain.column("fit_ok"))
+    _equals_the_one_pass_smoother(blocks, "ls", log)
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("backward pass")
+
+    monkeypatch.setattr(logs, "smooth_log", fail)
+    with pytest.raises(RuntimeError, match="backward pass"):
+        vk.estimate(log, estimator="ls", chunk_size=1500, smooth=True)
+    assert os.listdir(tmp_path) == []
+
+    # `estimate_csv` keeps the store beside its output (not in a /tmp that may be in RAM).
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    _write(tmp_path / "log.csv", log)
+    seen = []
+
+    def look(*args, **kwargs):
+        seen.append([p.name for p in out_dir.iterdir() if p.name.startswith("vke_smooth_")])
+        raise RuntimeError("backward pass")
+
+    monkeypatch.setattr(logs, "smooth_log", look)
+    with pytest.raises(RuntimeError, match="backward pass"):
+        vk.estimate_csv(str(tmp_path / "log.csv"), str(out_dir / "est.csv"), estimator="ls",
+                        smooth=True)  # fmt: skip
+    assert len(seen) == 1 and len(seen[0]) == 1
+    assert os.listdir(out_dir) == [] and sorted(os.listdir(tmp_path)) == ["log.csv", "out"]
 
 
 def _write(path, cols):

@@ -10,8 +10,6 @@ from .._constants import WINDOW
 from ..estimators import estimator_names, get_estimator, get_estimators
 from ..filters.continuous import FORMS, ContinuousOptions
 from ..io import atomic_open, ensure_writable_dir, load_filter_params, staged_dir, write_json
-from ..plots import save_figures
-from ..plots.reproduction import reproduction_figures
 from ..workflows.montecarlo.batch import check_offsets_seeds, check_speeds
 from ..workflows.report import summary_dict, summary_markdown
 from ..workflows.reproduction import (
@@ -126,13 +124,19 @@ def run(args: argparse.Namespace) -> int:
         say(f"solve failed: {line}")
     figures = {}
     if not args.no_figures:
+        # Imported here: matplotlib costs about 0.5 s of a `--no-figures` run's start.
+        from ..plots.reproduction import reproduction_figures
+
         say("drawing figures")
         figures = reproduction_figures(rep)
     # Everything is computed before the first file is written, into a staged folder that
     # is moved into --out at the end: a failure leaves an existing --out as it was.
     markdown = summary_markdown(summary, estimators, time.perf_counter() - start)
     with staged_dir(out) as stage:
-        save_figures(figures, stage)
+        if figures:
+            from ..plots import save_figures
+
+            save_figures(figures, stage)
         with atomic_open(os.path.join(stage, "summary.md")) as handle:
             handle.write(markdown)
         write_json(os.path.join(stage, "summary.json"), summary)

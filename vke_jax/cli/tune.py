@@ -8,8 +8,6 @@ import numpy as np
 from .._constants import ESTIMATE_NAMES, WINDOW
 from ..estimators import estimator_names, get_estimator
 from ..io import ensure_writable_dir, save_filter_params, staged_dir, write_json
-from ..plots import save_figures
-from ..plots.tuning import plot_history
 from ..vehicle.magic_formula import coefficient_names
 from ..workflows.tuning import INIT_KEYS, TUNE_TARGETS, run_tuning
 from ..workflows.tuning.presets import DEFAULT_TIRE_KEYS
@@ -208,6 +206,10 @@ def run(args: argparse.Namespace) -> int:
     if vehicle_record is not None:  # --vehicle: the car the plant and the filter ran with
         report["vehicle"] = vehicle_record
     # The figure first: a failure drawing it then leaves no params.json without it.
+    # matplotlib imported here, not with the CLI: the other commands start 0.5 s sooner.
+    from ..plots import save_figures
+    from ..plots.tuning import plot_history
+
     figure = plot_history(result.history, outcome.trainables)
     written = "tire.tir" if tire is not None else "params.json"
     # Staged: a failure while writing leaves an existing --out folder as it was.

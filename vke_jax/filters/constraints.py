@@ -53,11 +53,13 @@ def truncated_moments(
     a, b = jnp.where(unbounded, -1.0, a), jnp.where(unbounded, 1.0, b)
     # Reflect so that the interval sits on the lower side (a + b <= 0): there log_ndtr is
     # accurate for both ends and Phi(b) - Phi(a) does not cancel. Then only a can be -inf;
-    # it is replaced by b - 40, whose tail mass (< e^-800 of Phi(b)) is below rounding, so
-    # that values and gradients stay finite.
+    # it is replaced by min(b, 0) - 40, whose tail mass (< e^-800 of Phi(b)) is below
+    # rounding, so that values and gradients stay finite. (b - 40 alone is wrong for a
+    # mean more than ~37 sigma inside a one-sided bound: b > 37 there, and b - 40 cut the
+    # Gaussian off at a few sigma below its mean.)
     flip = (a + b) > 0
     a, b = jnp.where(flip, -b, a), jnp.where(flip, -a, b)
-    a = jnp.where(jnp.isinf(a), b - 40.0, a)
+    a = jnp.where(jnp.isinf(a), jnp.minimum(b, 0.0) - 40.0, a)
     log_Phi_a, log_Phi_b = log_ndtr(a), log_ndtr(b)
     log_Z = log_Phi_b + jnp.log1p(-jnp.exp(log_Phi_a - log_Phi_b))
     pa = jnp.exp(-0.5 * a**2 - _LOG_SQRT_2PI - log_Z)  # phi(a) / Z

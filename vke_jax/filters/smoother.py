@@ -42,13 +42,20 @@ Memory: `smooth(..., chunk_size=L)` runs the forward pass in chunks of L samples
 only the filter state at each chunk's start (the checkpoints), then walks the chunks
 backward, re-running each chunk's forward pass from its checkpoint to get its filtered
 and predicted moments and smoothing it; only 3 L full (n, n) matrices (P, P_{k|k-1}, Phi)
-exist at a time. Long logs (`workflows.logs`) use the same pieces (`smooth_steps`) from a
-host loop. Everything is `jit`, `vmap` and `grad` friendly.
+exist at a time. The backward pass over moments already at hand is `smooth_moments`: long
+logs (`workflows.logs`) run the filter once, write each sample's `FilterMoments` to a
+temporary file and smooth them chunk by chunk from a host loop (`workflows._log_smoothing`).
+Everything is `jit`, `vmap` and `grad` friendly.
 
-Cost: the one-pass form is the filter plus a backward pass without dynamics (its gain, its
-bounds and its outputs: about 0.6 of a filter step for the default nd). The checkpointed
-form runs the filter twice (a bounded memory cannot hold what the backward pass needs of
-the first pass), so it costs about 2.5 filters; `benchmarks/bench_smoother.py` measures both.
+Cost: the one-pass form is the filter (which also stores P, the prediction and Phi) plus a
+backward pass without dynamics (its gain, its bounds and its outputs, in one scan step that
+reads each stored matrix once): on the 3 s thesis manoeuvre, 16 records vmapped on a CPU,
+about 1.4-1.5 filters for the default nd and 2.0-2.1 for the 17-state ls, whose backward
+step (two 17 x 17 products and the 17-pivot elimination) is dearer than its filter step
+relative to the nd's. The checkpointed form runs the filter twice (a bounded memory cannot
+hold what the backward pass needs of the first pass), so it costs about 1.9-2.8 filters; the
+log path, about 1.5 (the filter's pass and writing the moments, then the backward pass);
+`benchmarks/bench_smoother.py` measures them.
 """
 
 import dataclasses
@@ -162,11 +169,34 @@ def _gain(P, P_pred, Phi):
     return (_solve_spd(C, (Phi @ P) / d[:, None]) / d[:, None]).T
 
 
-def _backward(model, options, bounds, carry, us, x_f, P_f, prediction, ok, index):
-    """The RTS backward pass over one segment of filtered moments, from its end."""
+class FilterMoments(NamedTuple):
+    """What the backward pass reads of the forward pass over a segment, per sample.
+
+    Attributes:
+        x: (T, n) filtered means. P: (T, n, n) filtered covariances.
+        x_pred, P_pred: (T, n), (T, n, n) the filter's prediction of each sample from the
+            one before. Phi: (T, n, n) the transition matrix of that prediction.
+    """
+
+    x: Float[Array, "T n"]
+    P: Float[Array, "T n n"]
+    x_pred: Float[Array, "T n"]
+    P_pred: Float[Array, "T n n"]
+    Phi: Float[Array, "T n n"]
+
+
+def _backward(model, options, bounds, carry, us, moments, ok, index, *, outputs_in_scan):
+    """The RTS backward pass over one segment of filtered moments, from its end.
+
+    The carry brings each sample the prediction of the sample after it (so the stored
+    arrays are read once, in place). `outputs_in_scan`: evaluate the outputs in the scan
+    step (best for a batch of records, `vmap`); else once after it, batched over time (best
+    for one long record: one evaluation of the output Jacobian for the whole segment
+    instead of T small ones), which needs the T smoothed covariances.
+    """
 
     def body(carry, inp):
-        u, x, P, (x_pred_k, P_pred_k, Phi_k), ok_k, k = inp
+        u, x, P, x_pred_k, P_pred_k, Phi_k, ok_k, k = inp
         # Nothing later to smooth with: the prediction over dt = 0 (x, P, I), so that the
         # discarded branch stays finite (a NaN there would poison the gradient of `where`).
         x_pred = jnp.where(carry.ok, carry.x_pred, x)
@@ -184,14 +214,67 @@ def _backward(model, options, bounds, carry, us, x_f, P_f, prediction, ok, index
         use = use & finite
         x_s = jnp.where(use, x_s, x)
         P_s = jnp.where(use, P_s, P)
-        y, y_std = output_moments(model, x_s, P_s, u)
         fail = jnp.where(failed, jnp.minimum(carry.fail_index, k), carry.fail_index)
         new = SmootherCarry(x_s, P_s, x_pred_k, P_pred_k, Phi_k, ok_k, fail)
+        if not outputs_in_scan:
+            return new, (x_s, P_s)
+        y, y_std = output_moments(model, x_s, P_s, u)
         emitted = (x_s, jnp.diagonal(P_s), P_s if options.full_covariance else None, y, y_std)
         return new, emitted
 
     body = jax.checkpoint(body) if options.checkpoint else body
-    return jax.lax.scan(body, carry, (us, x_f, P_f, prediction, ok, index), reverse=True)
+    sequence = (us, *moments, ok, index)
+    carry, emitted = jax.lax.scan(body, carry, sequence, reverse=True)
+    if outputs_in_scan:
+        return carry, emitted
+    x_s, P_s = emitted
+
+    def outputs(x, P, u):
+        return jax.vmap(lambda x, P, u: output_moments(model, x, P, u))(x, P, u)
+
+    y, y_std = (jax.checkpoint(outputs) if options.checkpoint else outputs)(x_s, P_s, us)
+    P_diag = jnp.diagonal(P_s, axis1=1, axis2=2)
+    return carry, (x_s, P_diag, P_s if options.full_covariance else None, y, y_std)
+
+
+def smooth_moments(
+    model: AbstractDesignModel,
+    moments: FilterMoments,
+    us: Float[ArrayLike, "T p"],
+    *,
+    carry: SmootherCarry | None = None,
+    options: FilterOptions | None = None,
+    valid: Bool[ArrayLike, " T"] | None = None,
+    offset: Int[ArrayLike, ""] = 0,
+    diverged_index: Int[ArrayLike, ""],
+    outputs_in_scan: bool = True,
+) -> tuple[SmootherCarry, tuple]:
+    """The backward pass over one segment whose forward pass is already run; no checks.
+
+    Args:
+        model, options: as `ekf.run_steps`. moments: the segment's `FilterMoments` (of a
+            forward pass with the same model and options). us: (T, p) its inputs.
+        carry, valid, offset: as `smooth_steps`. diverged_index: the whole run's
+            `diverged_index`; samples from it on are not smoothed.
+        outputs_in_scan: where the outputs are evaluated (`_backward`; the same numbers
+            to rounding).
+
+    Returns:
+        (the carry for the segment before, (x (T, n), P_diag (T, n), P (T, n, n) or None
+        unless `options.full_covariance`, outputs (T, k), outputs_std (T, k)) smoothed).
+    """
+    options = FilterOptions() if options is None else options
+    bounds = model_bounds(model, options)
+    us = jnp.asarray(us, float)
+    T, n = moments.x.shape
+    index = jnp.asarray(offset, jnp.int32) + jnp.arange(T, dtype=jnp.int32)
+    ok = index < jnp.asarray(diverged_index)
+    if valid is not None:
+        ok = ok & jnp.asarray(valid, bool)
+    if carry is None:
+        carry = end_carry(n, never=T)
+    return _backward(model, options, bounds, carry, us, moments, ok, index,
+                     outputs_in_scan=outputs_in_scan)  # fmt: skip
 
 
 def smooth_steps(
@@ -224,23 +307,17 @@ def smooth_steps(
         the segment; the filtered one has P full only with `options.full_covariance`).
     """
     options = FilterOptions() if options is None else options
-    bounds = model_bounds(model, options)
     ts = jnp.asarray(ts, float)
     us = jnp.asarray(us, float)
-    T, n = ts.shape[0], state.x.shape[0]
     full = dataclasses.replace(options, full_covariance=True)
     final, filtered, prediction = _run_steps(model, state, ts, us, zs, full, valid, transition=True)
     d = final.diverged_index if diverged_index is None else jnp.asarray(diverged_index)
-    index = jnp.asarray(offset, jnp.int32) + jnp.arange(T, dtype=jnp.int32)
-    ok = index < d
-    if valid is not None:
-        ok = ok & jnp.asarray(valid, bool)
-    if carry is None:
-        carry = end_carry(n, never=T)
-    carry, (x, P_diag, P, y, y_std) = _backward(
-        model, options, bounds, carry, us, filtered.x, filtered.P, prediction, ok, index
-    )
-    fail = carry.fail_index < jnp.asarray(offset, jnp.int32) + T  # failed in this segment
+    moments = FilterMoments(filtered.x, filtered.P, *prediction)
+    carry, (x, P_diag, P, y, y_std) = smooth_moments(
+        model, moments, us, carry=carry, options=options, valid=valid, offset=offset,
+        diverged_index=d,
+    )  # fmt: skip
+    fail = carry.fail_index < jnp.asarray(offset, jnp.int32) + ts.shape[0]  # failed here
     smoothed = dataclasses.replace(
         filtered, x=x, P_diag=P_diag, P=P, outputs=y, outputs_std=y_std,
         diverged=filtered.diverged | fail,
@@ -364,4 +441,12 @@ def _smooth_chunked(model, state, ts, us, zs, options, chunk_size):
     return SmootherResult(joined(smoothed, carry.fail_index), joined(filtered, T))
 
 
-__all__ = ["SmootherCarry", "SmootherResult", "end_carry", "smooth", "smooth_steps"]
+__all__ = [
+    "FilterMoments",
+    "SmootherCarry",
+    "SmootherResult",
+    "end_carry",
+    "smooth",
+    "smooth_moments",
+    "smooth_steps",
+]

@@ -38,9 +38,11 @@ before any work), then reads, filters and writes one chunk at a time (a log of u
 `HOLD_ROWS` rows is kept from the check instead of being read twice).
 
 `smooth=True` (`vke estimate --smooth`) writes the fixed-interval (RTS) smoother's estimates
-in the same columns instead (`filters.smoother`; the forward pass keeps the filter state
-before each chunk as a checkpoint, the backward pass re-runs and smooths one chunk at a
-time, so memory holds one chunk's covariances and the (T, columns) tables); with
+in the same columns instead (`filters.smoother`, `_log_smoothing`). The filter's pass also
+writes each row's filtered and predicted moments to a temporary file, removed afterwards:
+2.6 kB a row for nd, 5 kB for ls, beside the output for `estimate_csv` and in `TMPDIR` for
+`estimate`. The backward pass reads them back and smooths one chunk at a time, so memory
+holds a few chunks' covariances and the (T, columns) tables, and the filter runs once. With
 `keep_filtered=True` the filter's values follow as `<name>_filt` columns.
 
 If the filter diverges, the estimates from the first diverged row on are NaN and
@@ -57,6 +59,8 @@ is the `FitReport` whose `message` names the worst signals, the time span and li
 (units, signs).
 """
 
+import contextlib
+import dataclasses
 import math
 import os
 from typing import NamedTuple
@@ -70,12 +74,13 @@ from .._constants import ESTIMATE_NAMES
 from ..estimators import AbstractEstimator, FilterEstimator, estimator_names, get_estimator
 from ..estimators.smoothed import SmoothedEstimator
 from ..evaluation.diagnostics import FitMonitor, FitReport, default_fit_margin, divergence_reason
-from ..filters.ekf import FilterOptions, init_state, model_bounds, run_steps
+from ..filters.ekf import FilterOptions, _run_steps, init_state, model_bounds, run_steps
+from ..filters.smoother import FilterMoments
 from ..io.files import atomic_open
 from ..io.logs import as_columns, csv_blocks
 from ..io.tables import format_cell, write_rows
 from ..vehicle.params import VehicleParams
-from ._log_smoothing import smooth_log
+from ._log_smoothing import MomentStore, pack_moments, smooth_log
 
 MIN_ROWS = 10
 DEFAULT_CHUNK = 20_000
@@ -154,13 +159,19 @@ def _smoothing(est: AbstractEstimator, smooth: bool, keep_filtered: bool):
     return est, smooth
 
 
+def _moment_store(x0, smooth: bool, directory: str | None = None):
+    """A context manager: the smoother's `MomentStore` in a temporary folder made in
+    `directory` (None: the system's) and removed on leaving, or None."""
+    return MomentStore(len(x0), directory) if smooth else contextlib.nullcontext()
+
+
 def _smoothed_table(est, runner, cols, table, keep_filtered) -> np.ndarray:
     """The filter's table with the estimate columns smoothed (`_log_smoothing`), the
     filtered ones appended with `keep_filtered`; NaN from a diverged row on, as filtered."""
-    us, zs = est.select_signals(cols)
-    (estimate, std, lam, lam_std), _ = smooth_log(
-        est, runner.x0, runner.P0, np.asarray(cols["t"], float), np.asarray(us), np.asarray(zs),
-        length=runner.length, never=_NEVER, checkpoints=[*runner.checkpoints, runner.state],
+    us, _ = est.select_signals(cols)
+    estimate, std, lam, lam_std = smooth_log(
+        est, runner.store, np.asarray(us, float), length=runner.length, never=_NEVER,
+        diverged_index=_NEVER if runner.diverged_row is None else runner.diverged_row,
     )  # fmt: skip
     values = [estimate, std] + ([lam[:, None], lam_std[:, None]] if est.has_lambda else [])
     values = np.concatenate(values, axis=1)
@@ -308,14 +319,22 @@ def _start(est: AbstractEstimator, first, x0, P0, start):
 
 
 @eqx.filter_jit
-def _run_chunk(est, state, ts, us, zs, valid):
-    state, result = run_steps(est.model, state, ts, us, zs, options=est.options, valid=valid)
+def _run_chunk(est, state, ts, us, zs, valid, moments=False):
+    if moments:  # the smoother's forward pass: the same filter, and its moments (packed)
+        full = dataclasses.replace(est.options, full_covariance=True)
+        state, result, prediction = _run_steps(est.model, state, ts, us, zs, full, valid,
+                                               transition=True)  # fmt: skip
+        packed = pack_moments(FilterMoments(result.x, result.P, *prediction))
+    else:
+        state, result = run_steps(est.model, state, ts, us, zs, options=est.options, valid=valid)
     # Only the reported columns leave the program: XLA drops the rest of the result.
     run = est.as_run(result)
     # The normalised innovations and the NIS for the model-fit monitor.
     S_diag = jnp.diagonal(result.innovation_cov, axis1=1, axis2=2)
     nu = result.innovation / jnp.sqrt(jnp.maximum(S_diag, jnp.finfo(S_diag.dtype).tiny))
     fit = (nu, result.nis)
+    if moments:
+        return state, run.estimate, run.std, run.lam, run.lam_std, fit, packed
     return state, run.estimate, run.std, run.lam, run.lam_std, fit
 
 
@@ -353,7 +372,8 @@ class _Runner:
         self.x0, self.P0 = x0, P0
         self.length = length  # the filter runs pieces of this many samples (one program)
         self.state = None
-        self.checkpoints = []  # the state before each chunk (for the smoother)
+        # For the smoother: a `MomentStore` that receives the forward pass's moments.
+        self.store = None
         self.rows = 0
         self.diverged_row = None
         self.diverged_time = None
@@ -429,10 +449,15 @@ class _Runner:
         for a in range(0, n, self.length):
             piece = self._piece(t, us, zs, a, min(a + self.length, n))
             before = self.state
-            self.checkpoints.append(before)
-            self.state, estimate, std, lam, lam_std, (nu, nis) = _run_chunk(
-                self.est, before, *piece
-            )
+            if self.store is None:
+                self.state, estimate, std, lam, lam_std, (nu, nis) = _run_chunk(
+                    self.est, before, *piece
+                )
+            else:
+                self.state, estimate, std, lam, lam_std, (nu, nis), moments = _run_chunk(
+                    self.est, before, *piece, moments=True
+                )
+                self.store.append(moments, min(self.length, n - a))
             pieces.append((a, before, piece, (estimate, std, lam, lam_std, nu, nis)))
 
         def rows(k):  # output k of the pieces, their padding dropped: (n, ...)
@@ -604,10 +629,12 @@ def estimate(
     check = _DataCheck(est)
     check.block(cols)
     runner.mark_misfit_everywhere(check.causes())
-    parts = [runner.block({c: v[i : i + step] for c, v in cols.items()}) for i in range(0, T, step)]
-    table = np.concatenate(parts)
-    if smooth:
-        table = _smoothed_table(est, runner, cols, table, keep_filtered)
+    with _moment_store(x0, smooth) as runner.store:
+        parts = [runner.block({c: v[i : i + step] for c, v in cols.items()})
+                 for i in range(0, T, step)]  # fmt: skip
+        table = np.concatenate(parts)
+        if smooth:
+            table = _smoothed_table(est, runner, cols, table, keep_filtered)
     columns = output_columns(est, keep_filtered=keep_filtered)
     return LogEstimate(columns, table, name, x0, P0,
                        runner.diverged_row, runner.diverged_time, runner.diverged_reason,
@@ -701,7 +728,10 @@ def estimate_csv(
     kept = []
     held = []  # with smooth: (validated block, filtered table) until the backward pass
     # Atomic: a failure mid-log leaves no truncated CSV (nor overwrites a good one).
-    with atomic_open(out, newline="") as handle:
+    # The smoother's moments beside the output (on the disk it is written to, not a /tmp
+    # that may be in memory).
+    store = _moment_store(x0, smooth, os.path.dirname(os.path.abspath(out)))
+    with store as runner.store, atomic_open(out, newline="") as handle:
         write_rows(handle, [columns])
         if held_blocks is None:
             blocks = (validator.block(b) for b in csv_blocks(path, needed, chunk_size))
