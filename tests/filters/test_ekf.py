@@ -261,6 +261,47 @@ def test_split_and_iterated_updates_equal_the_plain_update(model, data, plain, o
     assert tree_allclose(result, plain, rtol=TOL, atol=TOL)
 
 
+class ConsideredModel(LinearModel):
+    """The linear model with fixed factors on its gain's rows (state c a consider state)."""
+
+    scale: jax.Array
+
+    def gain_scale(self, x, P, u, present):
+        return self.scale
+
+
+SCALE = np.array([1.0, 0.4, 0.0])
+
+
+def test_a_scaled_gain_is_applied_in_joseph_form_and_its_covariance_is_the_errors():
+    base = linear_model()
+    model = ConsideredModel(**{k: getattr(base, k) for k in "ABCDLQR"}, scale=jnp.asarray(SCALE))
+    u, z = jnp.array([0.3]), jnp.array([0.9, -0.4])
+    C, D, R = (np.asarray(getattr(base, k)) for k in "CDR")
+    K = SCALE[:, None] * np.linalg.solve(C @ P0 @ C.T + R, C @ P0).T
+    IKH = np.eye(3) - K @ C
+    x_ref = X0 + K @ (z - C @ X0 - D @ u)
+    P_ref = IKH @ P0 @ IKH.T + K @ R @ K.T
+    for iterations in (1, 3):
+        x, P, _ = update(model, jnp.asarray(X0), jnp.asarray(P0), z, u, iterations=iterations)
+        assert np.allclose(x, x_ref, rtol=TOL, atol=TOL)
+        assert np.allclose(P, P_ref, rtol=TOL, atol=TOL)
+    # The consider state keeps its prior mean and variance.
+    assert x_ref[2] == X0[2] and np.isclose(P_ref[2, 2], P0[2, 2], rtol=1e-14)
+    # P is the covariance of the error actually made (not that of the optimal gain).
+    rng = np.random.default_rng(1)
+    draws = 40_000
+    truth = X0 + rng.multivariate_normal(np.zeros(3), P0, draws)
+    zs = truth @ C.T + np.asarray(u) @ D.T + rng.multivariate_normal(np.zeros(2), R, draws)
+    post = jax.vmap(lambda z: update(model, jnp.asarray(X0), jnp.asarray(P0), z, u)[0])(
+        jnp.asarray(zs)
+    )
+    spread = np.cov((np.asarray(post) - truth).T)
+    assert np.allclose(spread, P_ref, rtol=0.04, atol=0.02 * np.sqrt(np.outer(*[np.diag(P_ref)] * 2)))
+    optimal = update(base, jnp.asarray(X0), jnp.asarray(P0), z, u)[1]
+    assert not np.allclose(spread, optimal, rtol=0.04)
+
+
 def test_vmap_over_seeds_equals_a_loop(model):
     ts, us, _ = make_data()
     zs = np.stack([make_data(seed=10 + s)[2] for s in range(3)])

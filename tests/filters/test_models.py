@@ -214,3 +214,36 @@ class TestKinematic:
         expected = kinematic_estimate(traj.inputs[:, 0], z[:, 1], z[:, 2], z[:, 0])
         assert tree_allclose(run.estimate[:, :2], expected)
         assert not bool(run.diverged)
+
+
+def test_nd_lambda_gain_factor_follows_the_reliability_of_its_sensitivity(traj):
+    """Full gain while the tires work, almost none while the slip is lost in its own
+    uncertainty (coasting), exactly the plain gain with lambda_gate = 0."""
+    from vke_jax.estimators import default_nd_model
+    from vke_jax.estimators.registry import get_estimator
+
+    model = default_nd_model()
+    x = get_estimator("nd").truth_states(traj)[PROBE]
+    u = traj.inputs[PROBE, :1]
+    present = jnp.ones(5, bool)
+    P = jnp.diag(jnp.array([1e-6] * 7 + [1e-4, 1e-4, 1e-3, 1.0, 1.0]))
+    factors = jax.jit(lambda m, *args: m.gain_scale(*args))
+
+    def scale(*args, model=model):
+        return factors(model, *args)
+
+    braking = scale(x, P, u, present)
+    assert np.all(np.asarray(braking)[np.arange(12) != 9] == 1.0)
+    assert 0.99 < float(braking[9]) <= 1.0
+    # Straight ahead with a slip of 1e-4, its std ~1.3e-3 (omega's 0.1 rad/s at 75 rad/s).
+    spin = (1.0 + 1e-4) * x[0] / model.vehicle.Rw
+    rolling = x.at[1:3].set(0.0).at[7:9].set(spin)
+    u = jnp.zeros(1)
+    uncertain = P.at[7, 7].set(0.01).at[8, 8].set(0.01)
+    assert 0.0 <= float(scale(rolling, uncertain, u, present)[9]) < 0.01
+    plain = default_nd_model(lambda_gate=0.0)
+    assert float(scale(rolling, uncertain, u, present, model=plain)[9]) == 1.0
+    # Only measured entries count: with ax and ay missing nothing measures lambda.
+    assert float(scale(x, P, u, present.at[3:].set(False))[9]) == 1.0
+    with pytest.raises(ValueError, match="lambda_gate"):
+        default_nd_model(lambda_gate=-1.0)

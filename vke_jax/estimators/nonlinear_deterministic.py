@@ -46,6 +46,12 @@ DEFAULT_ND_Q_LAMBDA = 0.01
 DEFAULT_ND_Q = {"vx": 3e-6, "vy": 1.5e-5, "r": 1e-6, "z_s": 1e-8, "z_s_dot": 1e-7,
                 "theta": 1e-8, "theta_dot": 1e-7, "omega_f": 0.0, "omega_r": 0.0,
                 "lam": 0.2, "tau_f": 3e5, "tau_r": 3e5}  # fmt: skip
+# k of lambda's gain factor in the default ND filter (`NDWheelStateModel.gain_scale`):
+# lambda takes half its optimal gain where its sensitivity is 3 of its standard deviations.
+# Without it the coasting after the thesis manoeuvre's release pulls lambda down by the
+# errors-in-variables attenuation and the smoother doubles the error. Chosen by a grid
+# over k on the four manoeuvres (docs/model.md, "Smoothing").
+DEFAULT_ND_LAMBDA_GATE = 3.0
 # Prior variance of the suspension states (z_s, z_s_dot, theta, theta_dot) of the default ND
 # filter [m^2, m^2/s^2, rad^2, rad^2/s^2]: a car driving normally (std 3 cm of heave, 1.8 deg
 # of pitch, 3 cm/s and 1.8 deg/s of their rates). With the thesis' 1e6 (only the bounds
@@ -63,7 +69,7 @@ CONTINUOUS_ND_SUSPENSION_P0 = 1.0
 
 def default_nd_model(**kwargs) -> NDWheelStateModel:
     """The default ND design model: wheel speeds and torques as states, process noise
-    `DEFAULT_ND_Q`.
+    `DEFAULT_ND_Q`, lambda's gain factor `DEFAULT_ND_LAMBDA_GATE`.
 
     Args:
         **kwargs: keywords of `NDWheelStateModel` (Q, q_lambda, q_torque, R, tire, ...).
@@ -74,6 +80,7 @@ def default_nd_model(**kwargs) -> NDWheelStateModel:
         (0.1, 300000.0)
     """
     kwargs.setdefault("Q", tuple(DEFAULT_ND_Q[n] for n in WHEEL_STATE_NAMES))
+    kwargs.setdefault("lambda_gate", DEFAULT_ND_LAMBDA_GATE)
     return NDWheelStateModel(**kwargs)
 
 

@@ -141,6 +141,26 @@ class AbstractDesignModel(eqx.Module):
         """
         return None
 
+    def gain_scale(
+        self,
+        x: Float[Array, " n"],
+        P: Float[Array, "n n"],
+        u: Float[Array, " p"],
+        present: Bool[Array, " m"],
+    ) -> Float[Array, " n"] | None:
+        """Factors in [0, 1] on the rows of the Kalman gain at the prior (x, P), or None
+        (the default) for the plain gain.
+
+        A factor below 1 makes that state partly a "consider" state for this sample
+        (Schmidt): it is updated by less than the optimal gain would, and the Joseph form
+        keeps P the covariance of the estimate actually made. A model uses it where its
+        linearisation would take information that is not there (a parameter whose
+        sensitivity is not known better than its own size). `present`: (m,) which entries
+        of z are measured. The continuous-discrete update applies it to every (sub-)update
+        of the sample; the continuous-time mode (`filters.continuous`) ignores it.
+        """
+        return None
+
 
 def select_signals(
     model: AbstractDesignModel, named: Mapping[str, ArrayLike]
@@ -382,21 +402,28 @@ def split_weights(splits: int, ratio: float) -> np.ndarray:
 
 class _Prior(NamedTuple):
     """What every way of assimilating one sample shares: the masked measurement linearised
-    at the prior, its gain K, and what the update reports."""
+    at the prior, its gain K, the model's gain factors (None: none), and what the update
+    reports."""
 
     meas: MaskedMeasurement
     K: Array
+    scale: Array | None
     info: UpdateInfo
 
 
 def _prior_terms(model, x, P, z, u) -> _Prior:
     meas = masked_measurement(model, x, u, z)
     chol, info = innovation_terms(P, meas)
-    return _Prior(meas, gain(chol, meas.H, P), info)
+    scale = model.gain_scale(x, P, u, meas.present)
+    return _Prior(meas, _scaled(scale, gain(chol, meas.H, P)), scale, info)
 
 
-def _gain(P, H, R):
-    return gain(innovation_covariance(P, H, R)[1], H, P)
+def _scaled(scale, K):
+    return K if scale is None else scale[:, None] * K
+
+
+def _gain(P, H, R, scale):
+    return _scaled(scale, gain(innovation_covariance(P, H, R)[1], H, P))
 
 
 def _assimilate(model, x, P, u, prior: _Prior, *, iterations, splits, split_ratio, bounds):
@@ -412,7 +439,7 @@ def _assimilate(model, x, P, u, prior: _Prior, *, iterations, splits, split_rati
         for i in range(iterations):
             if i > 0:
                 y, H = relinearise(model, x, u, meas)
-                K = _gain(P, H, R_sub)
+                K = _gain(P, H, R_sub, prior.scale)
             x = x_ref + K @ (y - H @ (x_ref - x))
         IKH = eye - K @ H
         P = symmetrize(IKH @ P @ IKH.T + K @ R_sub @ K.T)
@@ -433,7 +460,7 @@ def _assimilate(model, x, P, u, prior: _Prior, *, iterations, splits, split_rati
         x, P = carry
         R_sub = meas.R / beta
         y, H = relinearise(model, x, u, meas)
-        return sub_update(x, P, R_sub, y, H, _gain(P, H, R_sub)), None
+        return sub_update(x, P, R_sub, y, H, _gain(P, H, R_sub, prior.scale)), None
 
     weights = jnp.asarray(split_weights(splits, split_ratio), dtype=x.dtype)
     (x, P), _ = jax.lax.scan(body, (x, P), weights)

@@ -21,6 +21,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .._constants import ESTIMATE_NAMES
 from ..filters.ekf import FilterResult
 from ..filters.smoother import FilterMoments, end_carry, smooth_moments
 
@@ -159,7 +160,8 @@ def smooth_log(est, store: MomentStore, us, *, length: int, never: int, diverged
     stored = min(store.rows, T)
     carry = end_carry(store.n, never=never)
     d = jnp.asarray(diverged_index, jnp.int32)
-    parts = []
+    # Filled in place, chunk by chunk from the end: a long log's columns exist once.
+    columns = None
     for i in reversed(range(0, stored, length)):
         n = min(length, stored - i)
         pad = length - n
@@ -169,9 +171,13 @@ def smooth_log(est, store: MomentStore, us, *, length: int, never: int, diverged
             u = np.concatenate([u, np.broadcast_to(u[-1], (pad, u.shape[1]))])
         valid = np.arange(length) < n
         carry, sm = _backward(est, carry, rows, u, valid, jnp.asarray(i, jnp.int32), d)
-        parts.append([np.asarray(a)[:n] for a in sm])
-    columns = [np.concatenate(c) for c in zip(*reversed(parts), strict=True)]
-    if stored < T:
-        columns = [np.concatenate([c, np.full((T - stored, *c.shape[1:]), np.nan)])
-                   for c in columns]  # fmt: skip
-    return tuple(columns)
+        sm = [np.asarray(a) for a in sm]
+        if columns is None:
+            columns = tuple(np.full((T, *a.shape[1:]), np.nan, a.dtype) for a in sm)
+        for column, a in zip(columns, sm, strict=True):
+            column[i : i + n] = a[:n]
+    if columns is None:  # no moments at all: the first row diverged
+        k = len(ESTIMATE_NAMES)
+        columns = (np.full((T, k), np.nan), np.full((T, k), np.nan), np.full(T, np.nan),
+                   np.full(T, np.nan))  # fmt: skip
+    return columns

@@ -173,15 +173,16 @@ def _smoothed_table(est, runner, cols, table, keep_filtered) -> np.ndarray:
         est, runner.store, np.asarray(us, float), length=runner.length, never=_NEVER,
         diverged_index=_NEVER if runner.diverged_row is None else runner.diverged_row,
     )  # fmt: skip
-    values = [estimate, std] + ([lam[:, None], lam_std[:, None]] if est.has_lambda else [])
-    values = np.concatenate(values, axis=1)
-    if runner.diverged_row is not None:
-        values[runner.diverged_row :] = np.nan
     index = [output_columns(est).index(c) for c in _estimate_columns(est)]
-    filtered = table[:, index]
-    table = table.copy()
-    table[:, index] = values
-    return np.concatenate([table, filtered], axis=1) if keep_filtered else table
+    # Column by column into the filter's own table (a 10^6-row log's tables are its memory).
+    if keep_filtered:
+        table = np.concatenate([table, table[:, index]], axis=1)
+    values = [*estimate.T, *std.T] + ([lam, lam_std] if est.has_lambda else [])
+    for j, column in zip(index, values, strict=True):
+        table[:, j] = column
+        if runner.diverged_row is not None:
+            table[runner.diverged_row :, j] = np.nan
+    return table
 
 
 def _wheel_radius(est: AbstractEstimator) -> float:
@@ -633,6 +634,7 @@ def estimate(
         parts = [runner.block({c: v[i : i + step] for c, v in cols.items()})
                  for i in range(0, T, step)]  # fmt: skip
         table = np.concatenate(parts)
+        del parts
         if smooth:
             table = _smoothed_table(est, runner, cols, table, keep_filtered)
     columns = output_columns(est, keep_filtered=keep_filtered)
@@ -749,9 +751,9 @@ def estimate_csv(
             kept.append(table[offset::keep_every])
         if smooth:
             cols = {c: np.concatenate([b[c] for b, _ in held]) for c in held[0][0]}
-            table = _smoothed_table(est, runner, cols, np.concatenate([t for _, t in held]),
-                                    keep_filtered)  # fmt: skip
-            del held
+            table = np.concatenate([t for _, t in held])
+            del held  # before the backward pass: the blocks exist once, concatenated
+            table = _smoothed_table(est, runner, cols, table, keep_filtered)
             for i in range(0, rows, chunk_size):
                 _write_table(handle, table[i : i + chunk_size])
             kept.append(table[::keep_every])

@@ -20,14 +20,16 @@ such changes the wheel speeds follow the tire forces exactly (a locked wheel spi
 after the release included), which a random walk on omega itself could not.
 """
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..._checks import as_covariance, as_noise_density
+from ..._checks import as_covariance, as_noise_density, check_positive
 from ..._types import Array, Float, ScalarLike
 from ...vehicle.body import planar_accelerations
 from ...vehicle.params import DEFAULT_R0, BurckhardtParams, VehicleParams
 from ...vehicle.tire import TireParams
+from .._innovation import value_and_jacobian
 from ..ekf import AbstractDesignModel
 from .nonlinear_deterministic import (
     ND_OUTPUT_NAMES,
@@ -76,6 +78,9 @@ class NDWheelStateModel(AbstractDesignModel):
         q_lambda: random-walk intensity of lambda [1/s].
         q_torque: random-walk intensity of tau_f and tau_r [(N m)^2/s] (how fast the
             driver's brake and drive torques change).
+        lambda_gate: k [-] of lambda's gain factor (`gain_scale`): lambda takes half its
+            optimal gain where its sensitivity is k of its own standard deviations; 0
+            gives the plain EKF gain.
 
     Example:
         >>> model = NDWheelStateModel(q_torque=3e5, q_lambda=0.1)
@@ -87,6 +92,7 @@ class NDWheelStateModel(AbstractDesignModel):
     tire: TireParams
     Q: Float[Array, "12 12"]
     R: Float[Array, "5 5"]
+    lambda_gate: Float[Array, ""]
 
     def __init__(
         self,
@@ -100,6 +106,7 @@ class NDWheelStateModel(AbstractDesignModel):
         q_lambda: ScalarLike | None = None,
         q_torque: ScalarLike | None = None,
         R=tuple(DEFAULT_R0[i] for i in _SENSOR_ROWS),
+        lambda_gate: ScalarLike = 0.0,
     ):
         self.vehicle = VehicleParams() if vehicle is None else vehicle
         self.tire = BurckhardtParams() if tire is None else tire
@@ -110,6 +117,8 @@ class NDWheelStateModel(AbstractDesignModel):
                 Q = Q.at[indices, indices].set(value)
         self.Q = as_covariance(Q, 12, "Q", definite=False)
         self.R = as_covariance(R, 5, "R")
+        check_positive("lambda_gate", lambda_gate, allow_zero=True)
+        self.lambda_gate = jnp.asarray(lambda_gate, float)
 
     @property
     def state_names(self):
@@ -180,3 +189,26 @@ class NDWheelStateModel(AbstractDesignModel):
         free = np.full(2, np.inf)
         return (np.concatenate([lo[:7], -free, lo[7:], -free]),
                 np.concatenate([hi[:7], free, hi[7:], free]))  # fmt: skip
+
+    def gain_scale(self, x, P, u, present):
+        # While the tires barely work (coasting) lambda's sensitivity dh/dlambda ~ mu'(0) s
+        # is set by a slip estimate that is mostly noise: the plain gain then takes
+        # information that is not there and, as the slip's error also drives the innovation,
+        # pulls lambda down (the errors-in-variables attenuation; docs/model.md,
+        # "Smoothing"). The factor is lambda's reliability ratio, signal^2 / (signal^2 +
+        # k^2 spread^2), with the sensitivity's spread from P.
+        def sensitivity(x):
+            return jax.jvp(lambda x: self.measurement(x, u), (x,), (_unit(x, _LAMBDA),))[1]
+
+        H_lam, C = value_and_jacobian(sensitivity, 0, x)
+        C = C.at[:, _LAMBDA].set(0.0)  # lambda's own share: the model is linear in it
+        w = jnp.where(present, 1.0 / jnp.diag(self.R), 0.0)
+        signal = jnp.sum(w * H_lam**2)
+        spread = jnp.sum(w * jnp.einsum("mi,ij,mj->m", C, P, C))
+        total = signal + self.lambda_gate**2 * spread
+        factor = jnp.where(total > 0, signal / jnp.where(total > 0, total, 1.0), 1.0)
+        return jnp.ones_like(x).at[_LAMBDA].set(factor)
+
+
+def _unit(x, i):
+    return jnp.zeros_like(x).at[i].set(1.0)
