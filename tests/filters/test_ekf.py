@@ -297,7 +297,8 @@ def test_a_scaled_gain_is_applied_in_joseph_form_and_its_covariance_is_the_error
         jnp.asarray(zs)
     )
     spread = np.cov((np.asarray(post) - truth).T)
-    assert np.allclose(spread, P_ref, rtol=0.04, atol=0.02 * np.sqrt(np.outer(*[np.diag(P_ref)] * 2)))
+    scale = np.sqrt(np.outer(np.diag(P_ref), np.diag(P_ref)))
+    assert np.allclose(spread, P_ref, rtol=0.04, atol=0.02 * scale)
     optimal = update(base, jnp.asarray(X0), jnp.asarray(P0), z, u)[1]
     assert not np.allclose(spread, optimal, rtol=0.04)
 
