@@ -43,8 +43,8 @@ DEFAULT_ND_Q_LAMBDA = 0.01
 # torques' random walk (the brake and drive torques the ND filter does not know). Chosen by
 # a grid over the thesis manoeuvre, the step steer, the sine with dwell and the friction
 # step (docs/model.md, "Honest uncertainty", gives the provenance).
-DEFAULT_ND_Q = {"vx": 3e-6, "vy": 1.5e-5, "r": 1e-6, "z_s": 1e-8, "z_s_dot": 1e-7,
-                "theta": 1e-8, "theta_dot": 1e-7, "omega_f": 0.0, "omega_r": 0.0,
+DEFAULT_ND_Q = {"vx": 3e-6, "vy": 1.5e-5, "r": 1e-6, "z_s": 3e-10, "z_s_dot": 3e-9,
+                "theta": 3e-10, "theta_dot": 3e-9, "omega_f": 0.0, "omega_r": 0.0,
                 "lam": 0.2, "tau_f": 3e5, "tau_r": 3e5}  # fmt: skip
 # k of lambda's gain factor in the default ND filter (`NDWheelStateModel.gain_scale`):
 # lambda takes half its optimal gain where its sensitivity is 3 of its standard deviations.
