@@ -29,7 +29,6 @@ from ..._types import Array, Float, ScalarLike
 from ...vehicle.body import planar_accelerations
 from ...vehicle.params import DEFAULT_R0, BurckhardtParams, VehicleParams
 from ...vehicle.tire import TireParams
-from .._innovation import value_and_jacobian
 from ..ekf import AbstractDesignModel
 from .nonlinear_deterministic import (
     ND_OUTPUT_NAMES,
@@ -50,6 +49,8 @@ _BODY = slice(0, 7)
 _WHEELS = slice(7, 9)
 _LAMBDA = 9
 _TORQUES = slice(10, 12)
+# The states whose uncertainty spreads lambda's sensitivity: all but lambda and the torques.
+_SENSITIVE = np.arange(9)
 # |tau| beyond this [N m] is no car's wheel torque: a diverged filter.
 _MAX_TORQUE = 1e5
 # The longest prediction sub-step [s]: in the linear slip range the wheel spin is stiff,
@@ -200,11 +201,15 @@ class NDWheelStateModel(AbstractDesignModel):
         def sensitivity(x):
             return jax.jvp(lambda x: self.measurement(x, u), (x,), (_unit(x, _LAMBDA),))[1]
 
-        H_lam, C = value_and_jacobian(sensitivity, 0, x)
-        C = C.at[:, _LAMBDA].set(0.0)  # lambda's own share: the model is linear in it
+        # Its derivative along the states h depends on, lambda's own left out (the Burckhardt
+        # forces are linear in it) and the torques (h does not see them): 10 directions.
+        H_lam = sensitivity(x)
+        directions = jnp.eye(x.shape[0], dtype=x.dtype)[_SENSITIVE, :]
+        C = jax.vmap(lambda v: jax.jvp(sensitivity, (x,), (v,))[1], out_axes=1)(directions)
+        P_sub = P[np.ix_(_SENSITIVE, _SENSITIVE)]
         w = jnp.where(present, 1.0 / jnp.diag(self.R), 0.0)
         signal = jnp.sum(w * H_lam**2)
-        spread = jnp.sum(w * jnp.einsum("mi,ij,mj->m", C, P, C))
+        spread = jnp.sum(w * jnp.einsum("mi,ij,mj->m", C, P_sub, C))
         total = signal + self.lambda_gate**2 * spread
         factor = jnp.where(total > 0, signal / jnp.where(total > 0, total, 1.0), 1.0)
         return jnp.ones_like(x).at[_LAMBDA].set(factor)
