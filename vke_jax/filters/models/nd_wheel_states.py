@@ -202,7 +202,7 @@ class NDWheelStateModel(AbstractDesignModel):
             return jax.jvp(lambda x: self.measurement(x, u), (x,), (_unit(x, _LAMBDA),))[1]
 
         # Its derivative along the states h depends on, lambda's own left out (the Burckhardt
-        # forces are linear in it) and the torques (h does not see them): 10 directions.
+        # forces are linear in it) and the torques (h does not see them): 9 directions.
         H_lam = sensitivity(x)
         directions = jnp.eye(x.shape[0], dtype=x.dtype)[_SENSITIVE, :]
         C = jax.vmap(lambda v: jax.jvp(sensitivity, (x,), (v,))[1], out_axes=1)(directions)
