@@ -3,7 +3,8 @@
 The registered "nd" is the consistent ND filter: the wheel speeds are states measured with
 their noise and driven by the tire forces and unknown wheel torques (`NDWheelStateModel`,
 errors in variables), with the process noise
-`DEFAULT_ND_Q` (docs/model.md, "Honest uncertainty"), and the robust start
+`DEFAULT_ND_Q` and lambda's gain factor `DEFAULT_ND_LAMBDA_GATE` (docs/model.md, "Honest
+uncertainty"), and the robust start
 `DEFAULT_ND_OPTIONS` (docs/model.md, "Robust ND start"), from the thesis' x0 and
 P0 = 1e6 I with the suspension states' physical prior `DEFAULT_ND_SUSPENSION_P0`.
 "nd_inputs" is the previous default: the thesis' 8-state model with the measured wheel
@@ -103,8 +104,9 @@ def thesis_nd_model(**kwargs) -> NonlinearDeterministicModel:
 
 DESCRIPTION = (
     "12-state ND EKF with the wheel speeds as states measured with their noise, spun by the "
-    "tire forces and the unknown wheel torques (random walks), and a process noise tuned for "
-    "consistency; thesis x0 and P0 = 1e6 I (the suspension states: 1e-3, a "
+    "tire forces and the unknown wheel torques (random walks), a process noise tuned for "
+    "consistency, and lambda's gain scaled down while the tires coast; thesis x0 and "
+    "P0 = 1e6 I (the suspension states: 1e-3, a "
     "car driving normally) with the robust start: split first updates, the suspension "
     "states' and lambda's physical bounds applied by PDF truncation; "
     "in continuous mode the bounds become a prior variance of 1 on the suspension states"
