@@ -201,8 +201,9 @@ class NDWheelStateModel(AbstractDesignModel):
         def sensitivity(x):
             return jax.jvp(lambda x: self.measurement(x, u), (x,), (_unit(x, _LAMBDA),))[1]
 
-        # Its derivative along the states h depends on, lambda's own left out (the Burckhardt
-        # forces are linear in it) and the torques (h does not see them): 9 directions.
+        # Its derivative along the states h depends on: 9 directions. Lambda's own is left
+        # out (zero for the Burckhardt forces, which are linear in it), and h does not see
+        # the torques.
         H_lam = sensitivity(x)
         directions = jnp.eye(x.shape[0], dtype=x.dtype)[_SENSITIVE, :]
         C = jax.vmap(lambda v: jax.jvp(sensitivity, (x,), (v,))[1], out_axes=1)(directions)
