@@ -43,15 +43,16 @@ DEFAULT_ND_Q_LAMBDA = 0.01
 # (they follow the tire forces and the wheel torques), lambda's random walk, and the wheel
 # torques' random walk (the brake and drive torques the ND filter does not know). Chosen by
 # a grid over the thesis manoeuvre, the step steer, the sine with dwell and the friction
-# step (docs/model.md, "Honest uncertainty", gives the provenance).
+# step, the suspension entries by a later extension below the grid's lowest values
+# (docs/model.md, "Honest uncertainty", gives the provenance).
 DEFAULT_ND_Q = {"vx": 3e-6, "vy": 1.5e-5, "r": 1e-6, "z_s": 3e-10, "z_s_dot": 3e-9,
                 "theta": 3e-10, "theta_dot": 3e-9, "omega_f": 0.0, "omega_r": 0.0,
                 "lam": 0.2, "tau_f": 3e5, "tau_r": 3e5}  # fmt: skip
 # k of lambda's gain factor in the default ND filter (`NDWheelStateModel.gain_scale`):
 # lambda takes half its optimal gain where its sensitivity is 3 of its standard deviations.
 # Without it the coasting after the thesis manoeuvre's release pulls lambda down by the
-# errors-in-variables attenuation and the smoother doubles the error. Chosen by a grid
-# over k on the four manoeuvres (docs/model.md, "Smoothing").
+# errors-in-variables attenuation, and the smoother narrows the std around that bias.
+# Chosen by a grid over k on the four manoeuvres (docs/model.md, "Honest uncertainty").
 DEFAULT_ND_LAMBDA_GATE = 3.0
 # Prior variance of the suspension states (z_s, z_s_dot, theta, theta_dot) of the default ND
 # filter [m^2, m^2/s^2, rad^2, rad^2/s^2]: a car driving normally (std 3 cm of heave, 1.8 deg

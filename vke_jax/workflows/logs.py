@@ -180,8 +180,8 @@ def _smoothed_table(est, runner, cols, table, keep_filtered) -> np.ndarray:
     values = [*estimate.T, *std.T] + ([lam, lam_std] if est.has_lambda else [])
     for j, column in zip(index, values, strict=True):
         table[:, j] = column
-        if runner.diverged_row is not None:
-            table[runner.diverged_row :, j] = np.nan
+    if runner.diverged_row is not None:
+        table[runner.diverged_row :, index] = np.nan
     return table
 
 
