@@ -15,6 +15,7 @@ import pytest
 from helpers import ScalarModel, tree_allclose
 from jax.test_util import check_grads
 
+from vke_jax.filters import ekf
 from vke_jax.filters._innovation import innovation_terms, masked_measurement
 from vke_jax.filters.ekf import AbstractDesignModel, FilterOptions, run_filter, update
 from vke_jax.filters.models.nonlinear_deterministic import (
@@ -301,6 +302,48 @@ def test_a_scaled_gain_is_applied_in_joseph_form_and_its_covariance_is_the_error
     assert np.allclose(spread, P_ref, rtol=0.04, atol=0.02 * scale)
     optimal = update(base, jnp.asarray(X0), jnp.asarray(P0), z, u)[1]
     assert not np.allclose(spread, optimal, rtol=0.04)
+
+
+class JumpingModel(LinearModel):
+    """The linear model with extra prior variances proportional to the first innovation's
+    square (a stand-in for a jump test: it depends on the sample, as a real one does)."""
+
+    weight: jax.Array
+
+    def jump_variance(self, x, P, u, meas, info):
+        return self.weight * meas.innovation[0] ** 2
+
+
+WEIGHT = np.array([0.0, 2.0, 0.5])
+
+
+def test_jump_variance_is_added_to_the_prior_before_gain_and_innovation_moments():
+    base = linear_model()
+    model = JumpingModel(**{k: getattr(base, k) for k in "ABCDLQR"}, weight=jnp.asarray(WEIGHT))
+    u, z = jnp.array([0.3]), jnp.array([0.9, -0.4])
+    C, D = np.asarray(base.C), np.asarray(base.D)
+    extra = WEIGHT * (z[0] - C[0] @ X0 - D[0] @ u) ** 2
+    x, P, info = update(model, jnp.asarray(X0), jnp.asarray(P0), z, u)
+    x_ref, P_ref, info_ref = update(base, jnp.asarray(X0), jnp.asarray(P0 + np.diag(extra)), z, u)
+    assert tree_allclose((x, P, info), (x_ref, P_ref, info_ref), rtol=TOL, atol=TOL)
+    assert np.all(extra[1:] > 0.05)  # the case is not the plain update
+    # The step reports the widened prediction (what the smoother takes as that sample's
+    # process noise) and assimilates with it.
+    ts = jnp.array([0.0, 0.1])
+    us = jnp.stack([u, u])
+    zs = jnp.stack([z, z])
+    out = run_filter(model, X0, P0, ts, us, zs, options=FilterOptions(full_covariance=True))
+    state = ekf.init_state(X0, P0, ts[0], us[0], never=2)
+    state, _, _ = ekf._step(model, state, ts[0], us[0], zs[0], FilterOptions(), transition=True)
+    x_pred, P_pred = ekf.predict(base, state.x, state.P, state.u, jnp.asarray(0.1))
+    _, step_out, (_, P_pred_used, _) = ekf._step(
+        model, state, ts[1], us[1], zs[1], FilterOptions(), transition=True
+    )
+    extra = WEIGHT * (z[0] - C[0] @ x_pred - D[0] @ u) ** 2
+    assert np.allclose(P_pred_used, P_pred + np.diag(extra), rtol=TOL, atol=TOL)
+    x_ref, P_ref, _ = update(base, x_pred, P_pred + jnp.diag(extra), z, u)
+    assert np.allclose(step_out.x, x_ref, rtol=TOL, atol=TOL)
+    assert np.allclose(out.P[1], P_ref, rtol=TOL, atol=TOL)
 
 
 def test_vmap_over_seeds_equals_a_loop(model):

@@ -247,3 +247,48 @@ def test_nd_lambda_gain_factor_follows_the_reliability_of_its_sensitivity(traj):
     assert float(scale(x, P, u, present.at[3:].set(False))[9]) == 1.0
     with pytest.raises(ValueError, match="lambda_gate"):
         default_nd_model(lambda_gate=-1.0)
+
+
+def test_nd_jump_test_widens_the_prediction_by_what_the_innovation_shows(traj):
+    """No extra variance below the threshold; above it, lambda's (or a torque's) score in
+    chi-square(1) units falls from t to t / (1 + t - c) once the variance is added."""
+    from vke_jax.estimators import default_nd_model
+    from vke_jax.estimators.registry import get_estimator
+    from vke_jax.filters._innovation import innovation_terms, masked_measurement
+
+    c = 25.0
+    model = default_nd_model(lambda_jump=c, torque_jump=c)
+    x = get_estimator("nd").truth_states(traj)[PROBE]
+    u = traj.inputs[PROBE, :1]
+    P = jnp.diag(jnp.array([1e-6] * 7 + [1e-4, 1e-4, 1e-4, 1e2, 1e2]))
+    h = np.asarray(model.measurement(x, u))
+
+    @jax.jit
+    def terms(P, z):
+        meas = masked_measurement(model, x, u, z)
+        _, info = innovation_terms(P, meas)
+        return meas, info, model.jump_variance(x, P, u, meas, info)
+
+    def score(P, z, i):
+        meas, info, _ = terms(P, z)
+        S_inv_h = np.linalg.solve(np.asarray(info.innovation_cov), np.asarray(meas.H)[:, i])
+        return float(np.asarray(info.innovation) @ S_inv_h) ** 2 / float(meas.H[:, i] @ S_inv_h)
+
+    # The measurement a friction 20% lower would give (ax, ay, the wheels unchanged).
+    dropped = np.asarray(model.measurement(x.at[9].multiply(0.8), u))
+    for z, jumps in ((h + 0.3 * (dropped - h), False), (dropped, True)):
+        z = jnp.asarray(z)
+        _, _, extra = terms(P, z)
+        extra = np.asarray(extra)
+        assert np.all(extra >= 0) and np.all(extra[:9] == 0)
+        t = score(P, z, 9)
+        assert (t > c) == jumps and (extra[9] > 0) == jumps
+        if jumps:
+            t_after = score(P.at[9, 9].add(extra[9]), z, 9)
+            assert math.isclose(t_after, t / (1 + t - c), rel_tol=1e-8)
+            assert t > 50 and t_after < 1.5
+    # Off by default (None): the plain random walk.
+    meas, info, _ = terms(P, jnp.asarray(dropped))
+    assert default_nd_model(lambda_jump=None).jump_variance(x, P, u, meas, info) is None
+    with pytest.raises(ValueError, match="lambda_jump"):
+        default_nd_model(lambda_jump=0.0)

@@ -161,6 +161,30 @@ class AbstractDesignModel(eqx.Module):
         """
         return None
 
+    def jump_variance(
+        self,
+        x: Float[Array, " n"],
+        P: Float[Array, "n n"],
+        u: Float[Array, " p"],
+        meas: MaskedMeasurement,
+        info: UpdateInfo,
+    ) -> Float[Array, " n"] | None:
+        """Extra prior variances for this sample, chosen from its innovation, or None (the
+        default: the process noise alone).
+
+        For a parameter that is constant but may jump (a road's friction), a random walk
+        strong enough to follow the jump makes the prediction too uncertain wherever the
+        parameter holds still. A model can instead keep the walk small and add, at the
+        sample whose innovation shows a jump, the variance that the jump needs ("adjustable
+        level process noise", Bar-Shalom, Li and Kirubarajan 2001, sec. 11.2). The filter
+        adds `diag(result)` to the predicted P before the gain, the reported innovation
+        covariance, the NIS and the likelihood are computed, and the smoother sees it as
+        that sample's process noise. `meas`, `info`: the sample's measurement linearised at
+        x and its innovation moments with P (before the extra variance). Entries must be
+        >= 0. The continuous-time mode (`filters.continuous`) ignores it.
+        """
+        return None
+
 
 def select_signals(
     model: AbstractDesignModel, named: Mapping[str, ArrayLike]
@@ -411,11 +435,17 @@ class _Prior(NamedTuple):
     info: UpdateInfo
 
 
-def _prior_terms(model, x, P, z, u) -> _Prior:
+def _prior_terms(model, x, P, z, u) -> tuple[Array, _Prior]:
+    """(the predicted P the sample is assimilated with, its `_Prior`): P plus the model's
+    `jump_variance` for this sample, if any."""
     meas = masked_measurement(model, x, u, z)
     chol, info = innovation_terms(P, meas)
+    extra = model.jump_variance(x, P, u, meas, info)
+    if extra is not None:
+        P = P + jnp.diag(extra)
+        chol, info = innovation_terms(P, meas)
     scale = model.gain_scale(x, P, u, meas.present)
-    return _Prior(meas, _scaled(scale, gain(chol, meas.H, P)), scale, info)
+    return P, _Prior(meas, _scaled(scale, gain(chol, meas.H, P)), scale, info)
 
 
 def _scaled(scale, K):
@@ -494,7 +524,7 @@ def update(
         (x_post, P_post, UpdateInfo). The innovation, S, log-likelihood and NIS are those
         of the prior linearisation (the filter's predictive distribution of z).
     """
-    prior = _prior_terms(model, x, P, z, u)
+    P, prior = _prior_terms(model, x, P, z, u)
     x, P = _assimilate(
         model, x, P, u, prior, iterations=iterations, splits=splits, split_ratio=split_ratio,
         bounds=bounds,
@@ -672,7 +702,7 @@ def _step(model, state, t, u, z, options, *, transition):
         x_pred, P_pred = predict(model, state.x, state.P, state.u, dt, substeps=options.substeps)
         Phi = None
 
-    prior = _prior_terms(model, x_pred, P_pred, z, u)
+    P_pred, prior = _prior_terms(model, x_pred, P_pred, z, u)
 
     def assimilate(splits):
         return _assimilate(

@@ -20,11 +20,13 @@ such changes the wheel speeds follow the tire forces exactly (a locked wheel spi
 after the release included), which a random walk on omega itself could not.
 """
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..._checks import as_covariance, as_noise_density, check_positive
+from ..._linalg import cho_solve_unrolled, cholesky_unrolled
 from ..._types import Array, Float, ScalarLike
 from ...vehicle.body import planar_accelerations
 from ...vehicle.params import DEFAULT_R0, BurckhardtParams, VehicleParams
@@ -49,6 +51,8 @@ _BODY = slice(0, 7)
 _WHEELS = slice(7, 9)
 _LAMBDA = 9
 _TORQUES = slice(10, 12)
+# The states that may jump (`jump_variance`): lambda (a friction change) and the torques.
+_JUMPING = (9, 10, 11)
 # The states whose uncertainty spreads lambda's sensitivity: all but lambda and the torques.
 _SENSITIVE = np.arange(9)
 # |tau| beyond this [N m] is no car's wheel torque: a diverged filter.
@@ -82,6 +86,12 @@ class NDWheelStateModel(AbstractDesignModel):
         lambda_gate: k [-] of lambda's gain factor (`gain_scale`): lambda takes half its
             optimal gain where its sensitivity is k of its own standard deviations; 0
             gives the plain EKF gain.
+        lambda_jump: c [-] of lambda's jump test (`jump_variance`): a sample whose
+            innovation along lambda's sensitivity is t > c (chi-square(1) while lambda
+            holds still) adds to lambda's predicted variance what brings t to
+            t / (1 + t - c), about 1 for a jump; None (the default) adds none, and lambda
+            is a plain random walk.
+        torque_jump: the same test's c for each wheel torque (a brake applied or released).
 
     Example:
         >>> model = NDWheelStateModel(q_torque=3e5, q_lambda=0.1)
@@ -94,6 +104,8 @@ class NDWheelStateModel(AbstractDesignModel):
     Q: Float[Array, "12 12"]
     R: Float[Array, "5 5"]
     lambda_gate: Float[Array, ""]
+    lambda_jump: float | None = eqx.field(static=True)
+    torque_jump: float | None = eqx.field(static=True)
 
     def __init__(
         self,
@@ -108,6 +120,8 @@ class NDWheelStateModel(AbstractDesignModel):
         q_torque: ScalarLike | None = None,
         R=tuple(DEFAULT_R0[i] for i in _SENSOR_ROWS),
         lambda_gate: ScalarLike = 0.0,
+        lambda_jump: float | None = None,
+        torque_jump: float | None = None,
     ):
         self.vehicle = VehicleParams() if vehicle is None else vehicle
         self.tire = BurckhardtParams() if tire is None else tire
@@ -120,6 +134,14 @@ class NDWheelStateModel(AbstractDesignModel):
         self.R = as_covariance(R, 5, "R")
         check_positive("lambda_gate", lambda_gate, allow_zero=True)
         self.lambda_gate = jnp.asarray(lambda_gate, float)
+        if lambda_jump is not None:
+            check_positive("lambda_jump", lambda_jump)
+            lambda_jump = float(lambda_jump)
+        self.lambda_jump = lambda_jump
+        if torque_jump is not None:
+            check_positive("torque_jump", torque_jump)
+            torque_jump = float(torque_jump)
+        self.torque_jump = torque_jump
 
     @property
     def state_names(self):
@@ -214,6 +236,30 @@ class NDWheelStateModel(AbstractDesignModel):
         total = signal + self.lambda_gate**2 * spread
         factor = jnp.where(total > 0, signal / jnp.where(total > 0, total, 1.0), 1.0)
         return jnp.ones_like(x).at[_LAMBDA].set(factor)
+
+    def jump_variance(self, x, P, u, meas, info):
+        # A friction change is a jump of lambda, and a brake applied or released one of the
+        # wheel torques, which their small random walks cannot follow. The score of this
+        # sample's innovation along a state's sensitivity h tests for one:
+        # t = (h' S^-1 y)^2 / (h' S^-1 h) is chi-square(1) while the state holds still. A
+        # variance q on it turns t into t / (1 + q h' S^-1 h); q = (t - c) / (h' S^-1 h)
+        # above the threshold c leaves t' = t / (1 + t - c), about 1 for a jump: the
+        # prediction widens by what the innovation shows, and not at all below c.
+        thresholds = (self.lambda_jump, self.torque_jump, self.torque_jump)
+        tests = [(i, c) for i, c in zip(_JUMPING, thresholds, strict=True) if c is not None]
+        if not tests:
+            return None
+        index = np.array([i for i, _ in tests])
+        threshold = jnp.array([c for _, c in tests], dtype=x.dtype)
+        Hj = meas.H[:, index]
+        S_inv_H = cho_solve_unrolled(cholesky_unrolled(info.innovation_cov), Hj)
+        information = jnp.sum(Hj * S_inv_H, axis=0)
+        score = info.innovation @ S_inv_H
+        positive = information > 0
+        safe = jnp.where(positive, information, 1.0)
+        t = score**2 / safe
+        q = jnp.where(positive, jnp.maximum(t - threshold, 0.0) / safe, 0.0)
+        return jnp.zeros_like(x).at[index].set(q)
 
 
 def _unit(x, i):
