@@ -310,14 +310,14 @@ class JumpingModel(LinearModel):
 
     weight: jax.Array
 
-    def jump_variance(self, x, P, u, meas, info):
+    def adaptive_noise(self, x, P, u, dt, meas, info):
         return self.weight * meas.innovation[0] ** 2
 
 
 WEIGHT = np.array([0.0, 2.0, 0.5])
 
 
-def test_jump_variance_is_added_to_the_prior_before_gain_and_innovation_moments():
+def test_adaptive_noise_is_added_to_the_prior_before_gain_and_innovation_moments():
     base = linear_model()
     model = JumpingModel(**{k: getattr(base, k) for k in "ABCDLQR"}, weight=jnp.asarray(WEIGHT))
     u, z = jnp.array([0.3]), jnp.array([0.9, -0.4])

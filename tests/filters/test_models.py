@@ -267,7 +267,7 @@ def test_nd_jump_test_widens_the_prediction_by_what_the_innovation_shows(traj):
     def terms(P, z):
         meas = masked_measurement(model, x, u, z)
         _, info = innovation_terms(P, meas)
-        return meas, info, model.jump_variance(x, P, u, meas, info)
+        return meas, info, model.adaptive_noise(x, P, u, 0.0, meas, info)
 
     def score(P, z, i):
         meas, info, _ = terms(P, z)
@@ -289,6 +289,11 @@ def test_nd_jump_test_widens_the_prediction_by_what_the_innovation_shows(traj):
             assert t > 50 and t_after < 1.5
     # Off by default (None): the plain random walk.
     meas, info, _ = terms(P, jnp.asarray(dropped))
-    assert default_nd_model(lambda_jump=None).jump_variance(x, P, u, meas, info) is None
+    assert (
+        default_nd_model(lambda_jump=None, torque_jump=None, q_lambda_coasting=None).adaptive_noise(
+            x, P, u, 0.0, meas, info
+        )
+        is None
+    )
     with pytest.raises(ValueError, match="lambda_jump"):
         default_nd_model(lambda_jump=0.0)

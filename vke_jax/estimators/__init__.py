@@ -13,6 +13,7 @@ from .kinematic import KinematicEstimator, run_kinematic
 from .linear_stochastic import run_ls
 from .nonlinear_deterministic import (
     CONTINUOUS_ND_SUSPENSION_P0,
+    DEFAULT_ND_JUMP_THRESHOLD,
     DEFAULT_ND_LAMBDA_GATE,
     DEFAULT_ND_OPTIONS,
     DEFAULT_ND_Q,
@@ -28,6 +29,7 @@ from .registry import estimator_names, get_estimator, get_estimators, register_e
 
 __all__ = [
     "CONTINUOUS_ND_SUSPENSION_P0",
+    "DEFAULT_ND_JUMP_THRESHOLD",
     "DEFAULT_ND_LAMBDA_GATE",
     "DEFAULT_ND_OPTIONS",
     "DEFAULT_ND_Q",

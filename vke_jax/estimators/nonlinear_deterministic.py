@@ -47,13 +47,30 @@ DEFAULT_ND_Q_LAMBDA = 0.01
 # (docs/model.md, "Honest uncertainty", gives the provenance).
 DEFAULT_ND_Q = {"vx": 3e-6, "vy": 1.5e-5, "r": 1e-6, "z_s": 3e-10, "z_s_dot": 3e-9,
                 "theta": 3e-10, "theta_dot": 3e-9, "omega_f": 0.0, "omega_r": 0.0,
-                "lam": 0.2, "tau_f": 3e5, "tau_r": 3e5}  # fmt: skip
+                "lam": 2e-5, "tau_f": 3e4, "tau_r": 3e4}  # fmt: skip
 # k of lambda's gain factor in the default ND filter (`NDWheelStateModel.gain_scale`):
 # lambda takes half its optimal gain where its sensitivity is 3 of its standard deviations.
 # Without it the coasting after the thesis manoeuvre's release pulls lambda down by the
 # errors-in-variables attenuation, and the smoother narrows the std around that bias.
 # Chosen by a grid over k on the four manoeuvres (docs/model.md, "Honest uncertainty").
 DEFAULT_ND_LAMBDA_GATE = 3.0
+# c of the jump tests on lambda and on the wheel torques in the default ND filter
+# (`NDWheelStateModel.adaptive_noise`): a sample whose innovation along the state's
+# sensitivity is more than c in chi-square(1) units (p = 6e-7 while it holds still) widens the
+# prediction by the jump it shows. A friction change or a brake applied is then followed
+# within a sample or a few, and the random walks can be small where nothing jumps: with
+# lambda's walk strong enough to follow the friction drop (0.2), the accelerometers'
+# innovations were ~2x too small wherever the friction is constant (docs/model.md, "Honest
+# uncertainty"). 25 and 50 gave the same numbers on the four manoeuvres; 16 fired falsely
+# and tripled the thesis manoeuvre's lambda error.
+DEFAULT_ND_JUMP_THRESHOLD = 25.0
+# Lambda's random walk while the tires coast [1/s] and the sensitivity below which they count
+# as coasting [m/s^2 per unit lambda] (`NDWheelStateModel.q_lambda_coasting`): nothing measures
+# the friction then, so its std must widen until the tires work again. 0.2 is the walk the
+# previous default had everywhere; 0.1 m/s^2 against 0.3 cut the thesis manoeuvre's lambda
+# error after its coasting by half at the same width (0.18 against 0.19 after 0.5 s).
+DEFAULT_ND_Q_LAMBDA_COASTING = 0.2
+DEFAULT_ND_COASTING_SENSITIVITY = 0.1
 # Prior variance of the suspension states (z_s, z_s_dot, theta, theta_dot) of the default ND
 # filter [m^2, m^2/s^2, rad^2, rad^2/s^2]: a car driving normally (std 3 cm of heave, 1.8 deg
 # of pitch, 3 cm/s and 1.8 deg/s of their rates). With the thesis' 1e6 (only the bounds
@@ -71,7 +88,9 @@ CONTINUOUS_ND_SUSPENSION_P0 = 1.0
 
 def default_nd_model(**kwargs) -> NDWheelStateModel:
     """The default ND design model: wheel speeds and torques as states, process noise
-    `DEFAULT_ND_Q`, lambda's gain factor `DEFAULT_ND_LAMBDA_GATE`.
+    `DEFAULT_ND_Q`, lambda's gain factor `DEFAULT_ND_LAMBDA_GATE`, the jump tests on lambda
+    and the wheel torques at `DEFAULT_ND_JUMP_THRESHOLD`, lambda's walk while the tires coast
+    `DEFAULT_ND_Q_LAMBDA_COASTING`.
 
     Args:
         **kwargs: keywords of `NDWheelStateModel` (Q, q_lambda, q_torque, R, tire, ...).
@@ -79,10 +98,14 @@ def default_nd_model(**kwargs) -> NDWheelStateModel:
     Example:
         >>> model = default_nd_model(q_lambda=0.1)
         >>> float(model.Q[9, 9]), float(model.Q[10, 10])
-        (0.1, 300000.0)
+        (0.1, 30000.0)
     """
     kwargs.setdefault("Q", tuple(DEFAULT_ND_Q[n] for n in WHEEL_STATE_NAMES))
     kwargs.setdefault("lambda_gate", DEFAULT_ND_LAMBDA_GATE)
+    kwargs.setdefault("lambda_jump", DEFAULT_ND_JUMP_THRESHOLD)
+    kwargs.setdefault("torque_jump", DEFAULT_ND_JUMP_THRESHOLD)
+    kwargs.setdefault("q_lambda_coasting", DEFAULT_ND_Q_LAMBDA_COASTING)
+    kwargs.setdefault("coasting_sensitivity", DEFAULT_ND_COASTING_SENSITIVITY)
     return NDWheelStateModel(**kwargs)
 
 
@@ -106,7 +129,8 @@ def thesis_nd_model(**kwargs) -> NonlinearDeterministicModel:
 DESCRIPTION = (
     "12-state ND EKF with the wheel speeds as states measured with their noise, spun by the "
     "tire forces and the unknown wheel torques (random walks), a process noise tuned for "
-    "consistency, and lambda's gain scaled down while the tires coast; thesis x0 and "
+    "consistency, lambda's gain scaled down while the tires coast, and jump tests that widen "
+    "lambda's and the torques' prediction at a friction change or a brake applied; thesis x0 and "
     "P0 = 1e6 I (the suspension states: 1e-3, a "
     "car driving normally) with the robust start: split first updates, the suspension "
     "states' and lambda's physical bounds applied by PDF truncation; "

@@ -161,27 +161,30 @@ class AbstractDesignModel(eqx.Module):
         """
         return None
 
-    def jump_variance(
+    def adaptive_noise(
         self,
         x: Float[Array, " n"],
         P: Float[Array, "n n"],
         u: Float[Array, " p"],
+        dt: Float[Array, ""],
         meas: MaskedMeasurement,
         info: UpdateInfo,
     ) -> Float[Array, " n"] | None:
-        """Extra prior variances for this sample, chosen from its innovation, or None (the
-        default: the process noise alone).
+        """Extra prior variances for this sample, chosen from what the sample shows, or None
+        (the default: the process noise alone).
 
         For a parameter that is constant but may jump (a road's friction), a random walk
         strong enough to follow the jump makes the prediction too uncertain wherever the
         parameter holds still. A model can instead keep the walk small and add, at the
         sample whose innovation shows a jump, the variance that the jump needs ("adjustable
-        level process noise", Bar-Shalom, Li and Kirubarajan 2001, sec. 11.2). The filter
-        adds `diag(result)` to the predicted P before the gain, the reported innovation
-        covariance, the NIS and the likelihood are computed, and the smoother sees it as
-        that sample's process noise. `meas`, `info`: the sample's measurement linearised at
-        x and its innovation moments with P (before the extra variance). Entries must be
-        >= 0. The continuous-time mode (`filters.continuous`) ignores it.
+        level process noise", Bar-Shalom, Li and Kirubarajan 2001, sec. 11.2), or a walk
+        only while nothing measures the parameter. The filter adds `diag(result)` to the
+        predicted P before the gain, the reported innovation covariance, the NIS and the
+        likelihood are computed, and the smoother sees it as that sample's process noise.
+        `dt`: the interval since the previous sample [s] (0 at the first). `meas`, `info`:
+        the sample's measurement linearised at x and its innovation moments with P (before
+        the extra variance). Entries must be >= 0. The continuous-time mode
+        (`filters.continuous`) ignores it.
         """
         return None
 
@@ -435,12 +438,12 @@ class _Prior(NamedTuple):
     info: UpdateInfo
 
 
-def _prior_terms(model, x, P, z, u) -> tuple[Array, _Prior]:
+def _prior_terms(model, x, P, z, u, dt) -> tuple[Array, _Prior]:
     """(the predicted P the sample is assimilated with, its `_Prior`): P plus the model's
-    `jump_variance` for this sample, if any."""
+    `adaptive_noise` for this sample, if any."""
     meas = masked_measurement(model, x, u, z)
     chol, info = innovation_terms(P, meas)
-    extra = model.jump_variance(x, P, u, meas, info)
+    extra = model.adaptive_noise(x, P, u, jnp.asarray(dt, x.dtype), meas, info)
     if extra is not None:
         P = P + jnp.diag(extra)
         chol, info = innovation_terms(P, meas)
@@ -508,6 +511,7 @@ def update(
     splits: int = 1,
     split_ratio: float = 10.0,
     bounds: tuple[Float[ArrayLike, " n"], Float[ArrayLike, " n"]] | None = None,
+    dt: Float[ArrayLike, ""] = 0.0,
 ) -> tuple[Float[Array, " n"], Float[Array, "n n"], UpdateInfo]:
     """Measurement update at one sample, Joseph form, NaN entries of z skipped.
 
@@ -518,13 +522,15 @@ def update(
     at the current estimate. For a linear model both options give exactly the plain update.
     With `bounds` = (lo, hi) each sub-update of a sample with at least one measured entry is
     followed by the PDF truncation of the state to lo <= x <= hi
-    (`filters.constraints.truncate`).
+    (`filters.constraints.truncate`). (x, P) is the prediction; the model's
+    `adaptive_noise` for the sample is added to P first, with `dt` [s] the interval it was
+    predicted over.
 
     Returns:
         (x_post, P_post, UpdateInfo). The innovation, S, log-likelihood and NIS are those
         of the prior linearisation (the filter's predictive distribution of z).
     """
-    P, prior = _prior_terms(model, x, P, z, u)
+    P, prior = _prior_terms(model, x, P, z, u, dt)
     x, P = _assimilate(
         model, x, P, u, prior, iterations=iterations, splits=splits, split_ratio=split_ratio,
         bounds=bounds,
@@ -702,7 +708,7 @@ def _step(model, state, t, u, z, options, *, transition):
         x_pred, P_pred = predict(model, state.x, state.P, state.u, dt, substeps=options.substeps)
         Phi = None
 
-    P_pred, prior = _prior_terms(model, x_pred, P_pred, z, u)
+    P_pred, prior = _prior_terms(model, x_pred, P_pred, z, u, dt)
 
     def assimilate(splits):
         return _assimilate(

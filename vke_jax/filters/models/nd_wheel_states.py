@@ -51,7 +51,7 @@ _BODY = slice(0, 7)
 _WHEELS = slice(7, 9)
 _LAMBDA = 9
 _TORQUES = slice(10, 12)
-# The states that may jump (`jump_variance`): lambda (a friction change) and the torques.
+# The states that may jump (`adaptive_noise`): lambda (a friction change) and the torques.
 _JUMPING = (9, 10, 11)
 # The states whose uncertainty spreads lambda's sensitivity: all but lambda and the torques.
 _SENSITIVE = np.arange(9)
@@ -86,12 +86,17 @@ class NDWheelStateModel(AbstractDesignModel):
         lambda_gate: k [-] of lambda's gain factor (`gain_scale`): lambda takes half its
             optimal gain where its sensitivity is k of its own standard deviations; 0
             gives the plain EKF gain.
-        lambda_jump: c [-] of lambda's jump test (`jump_variance`): a sample whose
+        lambda_jump: c [-] of lambda's jump test (`adaptive_noise`): a sample whose
             innovation along lambda's sensitivity is t > c (chi-square(1) while lambda
             holds still) adds to lambda's predicted variance what brings t to
             t / (1 + t - c), about 1 for a jump; None (the default) adds none, and lambda
             is a plain random walk.
         torque_jump: the same test's c for each wheel torque (a brake applied or released).
+        q_lambda_coasting: lambda's random-walk intensity [1/s] while the tires coast, on
+            top of q_lambda: nothing measures lambda then, and a friction change shows
+            only when they work again. Weighted by a0^2 / (a0^2 + |dh/dlambda|^2), a0 =
+            `coasting_sensitivity` [m/s^2 per unit lambda]: ~1 when lambda's effect on the
+            accelerometers is below a0, ~0 when they see it. None: no such walk.
 
     Example:
         >>> model = NDWheelStateModel(q_torque=3e5, q_lambda=0.1)
@@ -106,6 +111,8 @@ class NDWheelStateModel(AbstractDesignModel):
     lambda_gate: Float[Array, ""]
     lambda_jump: float | None = eqx.field(static=True)
     torque_jump: float | None = eqx.field(static=True)
+    q_lambda_coasting: float | None = eqx.field(static=True)
+    coasting_sensitivity: float = eqx.field(static=True)
 
     def __init__(
         self,
@@ -122,6 +129,8 @@ class NDWheelStateModel(AbstractDesignModel):
         lambda_gate: ScalarLike = 0.0,
         lambda_jump: float | None = None,
         torque_jump: float | None = None,
+        q_lambda_coasting: float | None = None,
+        coasting_sensitivity: float = 0.1,
     ):
         self.vehicle = VehicleParams() if vehicle is None else vehicle
         self.tire = BurckhardtParams() if tire is None else tire
@@ -142,6 +151,12 @@ class NDWheelStateModel(AbstractDesignModel):
             check_positive("torque_jump", torque_jump)
             torque_jump = float(torque_jump)
         self.torque_jump = torque_jump
+        if q_lambda_coasting is not None:
+            check_positive("q_lambda_coasting", q_lambda_coasting, allow_zero=True)
+            q_lambda_coasting = float(q_lambda_coasting)
+        self.q_lambda_coasting = q_lambda_coasting
+        check_positive("coasting_sensitivity", coasting_sensitivity)
+        self.coasting_sensitivity = float(coasting_sensitivity)
 
     @property
     def state_names(self):
@@ -237,7 +252,8 @@ class NDWheelStateModel(AbstractDesignModel):
         factor = jnp.where(total > 0, signal / jnp.where(total > 0, total, 1.0), 1.0)
         return jnp.ones_like(x).at[_LAMBDA].set(factor)
 
-    def jump_variance(self, x, P, u, meas, info):
+    def adaptive_noise(self, x, P, u, dt, meas, info):
+        extra = jnp.zeros_like(x)
         # A friction change is a jump of lambda, and a brake applied or released one of the
         # wheel torques, which their small random walks cannot follow. The score of this
         # sample's innovation along a state's sensitivity h tests for one:
@@ -247,19 +263,26 @@ class NDWheelStateModel(AbstractDesignModel):
         # prediction widens by what the innovation shows, and not at all below c.
         thresholds = (self.lambda_jump, self.torque_jump, self.torque_jump)
         tests = [(i, c) for i, c in zip(_JUMPING, thresholds, strict=True) if c is not None]
-        if not tests:
-            return None
-        index = np.array([i for i, _ in tests])
-        threshold = jnp.array([c for _, c in tests], dtype=x.dtype)
-        Hj = meas.H[:, index]
-        S_inv_H = cho_solve_unrolled(cholesky_unrolled(info.innovation_cov), Hj)
-        information = jnp.sum(Hj * S_inv_H, axis=0)
-        score = info.innovation @ S_inv_H
-        positive = information > 0
-        safe = jnp.where(positive, information, 1.0)
-        t = score**2 / safe
-        q = jnp.where(positive, jnp.maximum(t - threshold, 0.0) / safe, 0.0)
-        return jnp.zeros_like(x).at[index].set(q)
+        if tests:
+            index = np.array([i for i, _ in tests])
+            threshold = jnp.array([c for _, c in tests], dtype=x.dtype)
+            Hj = meas.H[:, index]
+            S_inv_H = cho_solve_unrolled(cholesky_unrolled(info.innovation_cov), Hj)
+            information = jnp.sum(Hj * S_inv_H, axis=0)
+            score = info.innovation @ S_inv_H
+            positive = information > 0
+            safe = jnp.where(positive, information, 1.0)
+            t = score**2 / safe
+            q = jnp.where(positive, jnp.maximum(t - threshold, 0.0) / safe, 0.0)
+            extra = extra.at[index].set(q)
+        # While the tires coast nothing measures lambda, and a change there shows only when
+        # they work again: its variance grows by the walk q_lambda_coasting, weighted by
+        # a0^2 / (a0^2 + |dh/dlambda|^2) (1 coasting, ~0 while the accelerometers see it).
+        if self.q_lambda_coasting is not None:
+            sensitivity2 = jnp.sum(meas.H[:, _LAMBDA] ** 2)
+            a0 = self.coasting_sensitivity**2
+            extra = extra.at[_LAMBDA].add(dt * self.q_lambda_coasting * a0 / (a0 + sensitivity2))
+        return None if not tests and self.q_lambda_coasting is None else extra
 
 
 def _unit(x, i):
