@@ -297,3 +297,28 @@ def test_nd_jump_test_widens_the_prediction_by_what_the_innovation_shows(traj):
     )
     with pytest.raises(ValueError, match="lambda_jump"):
         default_nd_model(lambda_jump=0.0)
+
+
+def test_nd_lambda_walks_while_the_tires_coast_and_not_while_they_work(traj):
+    from vke_jax.estimators import DEFAULT_ND_Q_LAMBDA_COASTING, default_nd_model
+    from vke_jax.estimators.registry import get_estimator
+    from vke_jax.filters._innovation import innovation_terms, masked_measurement
+
+    model = default_nd_model(lambda_jump=None, torque_jump=None)
+    braking = get_estimator("nd").truth_states(traj)[PROBE]
+    # Straight ahead, the wheels rolling free: no slip, no force, nothing sees lambda.
+    rolling = braking.at[1:3].set(0.0).at[7:9].set(braking[0] / model.vehicle.Rw)
+    P = jnp.diag(jnp.array([1e-6] * 7 + [1e-4, 1e-4, 1e-4, 1e2, 1e2]))
+    dt = 1e-3
+
+    @jax.jit
+    def extra(x, u):
+        meas = masked_measurement(model, x, u, model.measurement(x, u))
+        _, info = innovation_terms(P, meas)
+        return model.adaptive_noise(x, P, u, jnp.asarray(dt), meas, info)
+
+    coasting = np.asarray(extra(rolling, jnp.zeros(1)))
+    working = np.asarray(extra(braking, traj.inputs[PROBE, :1]))
+    assert np.all(coasting[np.arange(12) != 9] == 0) and np.all(working[np.arange(12) != 9] == 0)
+    assert math.isclose(coasting[9], dt * DEFAULT_ND_Q_LAMBDA_COASTING, rel_tol=1e-6)
+    assert 0 <= working[9] < 1e-3 * coasting[9]

@@ -13,11 +13,13 @@ from .kinematic import KinematicEstimator, run_kinematic
 from .linear_stochastic import run_ls
 from .nonlinear_deterministic import (
     CONTINUOUS_ND_SUSPENSION_P0,
+    DEFAULT_ND_COASTING_SENSITIVITY,
     DEFAULT_ND_JUMP_THRESHOLD,
     DEFAULT_ND_LAMBDA_GATE,
     DEFAULT_ND_OPTIONS,
     DEFAULT_ND_Q,
     DEFAULT_ND_Q_LAMBDA,
+    DEFAULT_ND_Q_LAMBDA_COASTING,
     DEFAULT_ND_SUSPENSION_P0,
     THESIS_ND_OPTIONS,
     default_nd_model,
@@ -29,8 +31,10 @@ from .registry import estimator_names, get_estimator, get_estimators, register_e
 
 __all__ = [
     "CONTINUOUS_ND_SUSPENSION_P0",
+    "DEFAULT_ND_COASTING_SENSITIVITY",
     "DEFAULT_ND_JUMP_THRESHOLD",
     "DEFAULT_ND_LAMBDA_GATE",
+    "DEFAULT_ND_Q_LAMBDA_COASTING",
     "DEFAULT_ND_OPTIONS",
     "DEFAULT_ND_Q",
     "DEFAULT_ND_Q_LAMBDA",
