@@ -41,13 +41,14 @@ DEFAULT_ND_Q_LAMBDA = 0.01
 # equations' model error), a trace on the suspension states (their variance would otherwise
 # decay to a denormal: the damped suspension forgets its start), none on the wheel speeds
 # (they follow the tire forces and the wheel torques), lambda's random walk, and the wheel
-# torques' random walk (the brake and drive torques the ND filter does not know). Chosen by
-# a grid over the thesis manoeuvre, the step steer, the sine with dwell and the friction
-# step, the suspension entries by a later extension below the grid's lowest values
+# torques' random walk (the brake and drive torques the ND filter does not know); their jumps
+# are the jump tests' (below). Set by `vke tune --filter nd --tune q --loss nees
+# --train-seeds 4 --test-seeds 2 --steps 15` from a grid point over the thesis manoeuvre, the
+# step steer, the sine with dwell and the friction step, rounded to two digits
 # (docs/model.md, "Honest uncertainty", gives the provenance).
-DEFAULT_ND_Q = {"vx": 3e-6, "vy": 1.5e-5, "r": 1e-6, "z_s": 3e-10, "z_s_dot": 3e-9,
-                "theta": 3e-10, "theta_dot": 3e-9, "omega_f": 0.0, "omega_r": 0.0,
-                "lam": 2e-5, "tau_f": 3e4, "tau_r": 3e4}  # fmt: skip
+DEFAULT_ND_Q = {"vx": 2.9e-6, "vy": 1.7e-5, "r": 1.1e-6, "z_s": 3.2e-10, "z_s_dot": 3.1e-9,
+                "theta": 3.1e-10, "theta_dot": 3.0e-9, "omega_f": 1e-8, "omega_r": 1e-8,
+                "lam": 2.2e-5, "tau_f": 3.5e4, "tau_r": 3.5e4}  # fmt: skip
 # k of lambda's gain factor in the default ND filter (`NDWheelStateModel.gain_scale`):
 # lambda takes half its optimal gain where its sensitivity is 3 of its standard deviations.
 # Without it the coasting after the thesis manoeuvre's release pulls lambda down by the
@@ -98,7 +99,7 @@ def default_nd_model(**kwargs) -> NDWheelStateModel:
     Example:
         >>> model = default_nd_model(q_lambda=0.1)
         >>> float(model.Q[9, 9]), float(model.Q[10, 10])
-        (0.1, 30000.0)
+        (0.1, 35000.0)
     """
     kwargs.setdefault("Q", tuple(DEFAULT_ND_Q[n] for n in WHEEL_STATE_NAMES))
     kwargs.setdefault("lambda_gate", DEFAULT_ND_LAMBDA_GATE)
