@@ -311,7 +311,7 @@ class JumpingModel(LinearModel):
     weight: jax.Array
 
     def adaptive_noise(self, x, P, u, dt, meas, info):
-        return self.weight * meas.innovation[0] ** 2
+        return jnp.diag(self.weight * meas.innovation[0] ** 2)
 
 
 WEIGHT = np.array([0.0, 2.0, 0.5])

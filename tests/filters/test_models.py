@@ -250,14 +250,14 @@ def test_nd_lambda_gain_factor_follows_the_reliability_of_its_sensitivity(traj):
 
 
 def test_nd_jump_test_widens_the_prediction_by_what_the_innovation_shows(traj):
-    """No extra variance below the threshold; above it, lambda's (or a torque's) score in
-    chi-square(1) units falls from t to t / (1 + t - c) once the variance is added."""
+    """No extra variance below the threshold; above it, lambda's score in chi-square(1) units
+    falls from t to t / (1 + t - c) once the variance is added."""
     from vke_jax.estimators import default_nd_model
     from vke_jax.estimators.registry import get_estimator
     from vke_jax.filters._innovation import innovation_terms, masked_measurement
 
     c = 25.0
-    model = default_nd_model(lambda_jump=c, torque_jump=c)
+    model = default_nd_model(lambda_jump=c)
     x = get_estimator("nd").truth_states(traj)[PROBE]
     u = traj.inputs[PROBE, :1]
     P = jnp.diag(jnp.array([1e-6] * 7 + [1e-4, 1e-4, 1e-4, 1e2, 1e2]))
@@ -290,7 +290,7 @@ def test_nd_jump_test_widens_the_prediction_by_what_the_innovation_shows(traj):
     # Off by default (None): the plain random walk.
     meas, info, _ = terms(P, jnp.asarray(dropped))
     assert (
-        default_nd_model(lambda_jump=None, torque_jump=None, q_lambda_coasting=None).adaptive_noise(
+        default_nd_model(lambda_jump=None, q_lambda_coasting=None).adaptive_noise(
             x, P, u, 0.0, meas, info
         )
         is None
@@ -304,7 +304,7 @@ def test_nd_lambda_walks_while_the_tires_coast_and_not_while_they_work(traj):
     from vke_jax.estimators.registry import get_estimator
     from vke_jax.filters._innovation import innovation_terms, masked_measurement
 
-    model = default_nd_model(lambda_jump=None, torque_jump=None)
+    model = default_nd_model(lambda_jump=None)
     braking = get_estimator("nd").truth_states(traj)[PROBE]
     # Straight ahead, the wheels rolling free: no slip, no force, nothing sees lambda.
     rolling = braking.at[1:3].set(0.0).at[7:9].set(braking[0] / model.vehicle.Rw)

@@ -41,11 +41,11 @@ DEFAULT_ND_Q_LAMBDA = 0.01
 # equations' model error), a trace on the suspension states (their variance would otherwise
 # decay to a denormal: the damped suspension forgets its start), none on the wheel speeds
 # (they follow the tire forces and the wheel torques), lambda's random walk, and the wheel
-# torques' random walk (the brake and drive torques the ND filter does not know); their jumps
-# are the jump tests' (below). Set by `vke tune --filter nd --tune q --loss nees
-# --train-seeds 4 --test-seeds 2 --steps 15` from a grid point over the thesis manoeuvre, the
-# step steer, the sine with dwell and the friction step, rounded to two digits
-# (docs/model.md, "Honest uncertainty", gives the provenance).
+# torques' random walk (the brake and drive torques the ND filter does not know: a brake
+# applied or released is followed by the walk alone). Set by `vke tune --filter nd --tune q
+# --loss nees --train-seeds 4 --test-seeds 2 --steps 15` from a grid point over the thesis
+# manoeuvre, the step steer, the sine with dwell and the friction step, rounded to two
+# digits (docs/model.md, "Honest uncertainty", gives the provenance).
 DEFAULT_ND_Q = {"vx": 2.9e-6, "vy": 1.7e-5, "r": 1.1e-6, "z_s": 3.2e-10, "z_s_dot": 3.1e-9,
                 "theta": 3.1e-10, "theta_dot": 3.0e-9, "omega_f": 1e-8, "omega_r": 1e-8,
                 "lam": 2.2e-5, "tau_f": 3.5e4, "tau_r": 3.5e4}  # fmt: skip
@@ -55,12 +55,11 @@ DEFAULT_ND_Q = {"vx": 2.9e-6, "vy": 1.7e-5, "r": 1.1e-6, "z_s": 3.2e-10, "z_s_do
 # errors-in-variables attenuation, and the smoother narrows the std around that bias.
 # Chosen by a grid over k on the four manoeuvres (docs/model.md, "Honest uncertainty").
 DEFAULT_ND_LAMBDA_GATE = 3.0
-# c of the jump tests on lambda and on the wheel torques in the default ND filter
-# (`NDWheelStateModel.adaptive_noise`): a sample whose innovation along the state's
-# sensitivity is more than c in chi-square(1) units (p = 6e-7 while it holds still) widens the
-# prediction by the jump it shows. A friction change or a brake applied is then followed
-# within a sample or a few, and the random walks can be small where nothing jumps: with
-# lambda's walk strong enough to follow the friction drop (0.2), the accelerometers'
+# c of the jump test on lambda in the default ND filter (`NDWheelStateModel.adaptive_noise`):
+# a sample whose innovation along lambda's sensitivity is more than c in chi-square(1) units
+# (p = 6e-7 while the friction holds still) widens the prediction by the jump it shows. A
+# friction change is then followed within a sample or a few, and lambda's random walk can be
+# small: with a walk strong enough to follow the friction drop (0.2), the accelerometers'
 # innovations were ~2x too small wherever the friction is constant (docs/model.md, "Honest
 # uncertainty"). 25 and 50 gave the same numbers on the four manoeuvres; 16 fired falsely
 # and tripled the thesis manoeuvre's lambda error.
@@ -89,8 +88,8 @@ CONTINUOUS_ND_SUSPENSION_P0 = 1.0
 
 def default_nd_model(**kwargs) -> NDWheelStateModel:
     """The default ND design model: wheel speeds and torques as states, process noise
-    `DEFAULT_ND_Q`, lambda's gain factor `DEFAULT_ND_LAMBDA_GATE`, the jump tests on lambda
-    and the wheel torques at `DEFAULT_ND_JUMP_THRESHOLD`, lambda's walk while the tires coast
+    `DEFAULT_ND_Q`, lambda's gain factor `DEFAULT_ND_LAMBDA_GATE`, the jump test on lambda at
+    `DEFAULT_ND_JUMP_THRESHOLD`, lambda's walk while the tires coast
     `DEFAULT_ND_Q_LAMBDA_COASTING`.
 
     Args:
@@ -104,7 +103,6 @@ def default_nd_model(**kwargs) -> NDWheelStateModel:
     kwargs.setdefault("Q", tuple(DEFAULT_ND_Q[n] for n in WHEEL_STATE_NAMES))
     kwargs.setdefault("lambda_gate", DEFAULT_ND_LAMBDA_GATE)
     kwargs.setdefault("lambda_jump", DEFAULT_ND_JUMP_THRESHOLD)
-    kwargs.setdefault("torque_jump", DEFAULT_ND_JUMP_THRESHOLD)
     kwargs.setdefault("q_lambda_coasting", DEFAULT_ND_Q_LAMBDA_COASTING)
     kwargs.setdefault("coasting_sensitivity", DEFAULT_ND_COASTING_SENSITIVITY)
     return NDWheelStateModel(**kwargs)
@@ -130,8 +128,8 @@ def thesis_nd_model(**kwargs) -> NonlinearDeterministicModel:
 DESCRIPTION = (
     "12-state ND EKF with the wheel speeds as states measured with their noise, spun by the "
     "tire forces and the unknown wheel torques (random walks), a process noise tuned for "
-    "consistency, lambda's gain scaled down while the tires coast, and jump tests that widen "
-    "lambda's and the torques' prediction at a friction change or a brake applied; thesis x0 and "
+    "consistency, lambda's gain scaled down while the tires coast, a jump test that widens "
+    "lambda's prediction at a friction change and its walk while the tires coast; thesis x0 and "
     "P0 = 1e6 I (the suspension states: 1e-3, a "
     "car driving normally) with the robust start: split first updates, the suspension "
     "states' and lambda's physical bounds applied by PDF truncation; "

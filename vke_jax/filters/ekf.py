@@ -169,8 +169,8 @@ class AbstractDesignModel(eqx.Module):
         dt: Float[Array, ""],
         meas: MaskedMeasurement,
         info: UpdateInfo,
-    ) -> Float[Array, " n"] | None:
-        """Extra prior variances for this sample, chosen from what the sample shows, or None
+    ) -> Float[Array, "n n"] | None:
+        """Extra prior covariance for this sample, chosen from what the sample shows, or None
         (the default: the process noise alone).
 
         For a parameter that is constant but may jump (a road's friction), a random walk
@@ -178,13 +178,13 @@ class AbstractDesignModel(eqx.Module):
         parameter holds still. A model can instead keep the walk small and add, at the
         sample whose innovation shows a jump, the variance that the jump needs ("adjustable
         level process noise", Bar-Shalom, Li and Kirubarajan 2001, sec. 11.2), or a walk
-        only while nothing measures the parameter. The filter adds `diag(result)` to the
+        only while nothing measures the parameter. The filter adds the (n, n) result to the
         predicted P before the gain, the reported innovation covariance, the NIS and the
         likelihood are computed, and the smoother sees it as that sample's process noise.
         `dt`: the interval since the previous sample [s] (0 at the first). `meas`, `info`:
         the sample's measurement linearised at x and its innovation moments with P (before
-        the extra variance). Entries must be >= 0. The continuous-time mode
-        (`filters.continuous`) ignores it.
+        the extra covariance). It must be symmetric positive semi-definite. The
+        continuous-time mode (`filters.continuous`) ignores it.
         """
         return None
 
@@ -445,7 +445,7 @@ def _prior_terms(model, x, P, z, u, dt) -> tuple[Array, _Prior]:
     chol, info = innovation_terms(P, meas)
     extra = model.adaptive_noise(x, P, u, jnp.asarray(dt, x.dtype), meas, info)
     if extra is not None:
-        P = P + jnp.diag(extra)
+        P = P + extra
         chol, info = innovation_terms(P, meas)
     scale = model.gain_scale(x, P, u, meas.present)
     return P, _Prior(meas, _scaled(scale, gain(chol, meas.H, P)), scale, info)

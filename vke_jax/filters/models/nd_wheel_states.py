@@ -51,8 +51,6 @@ _BODY = slice(0, 7)
 _WHEELS = slice(7, 9)
 _LAMBDA = 9
 _TORQUES = slice(10, 12)
-# The states that may jump (`adaptive_noise`): lambda (a friction change) and the torques.
-_JUMPING = (9, 10, 11)
 # The states whose uncertainty spreads lambda's sensitivity: all but lambda and the torques.
 _SENSITIVE = np.arange(9)
 # |tau| beyond this [N m] is no car's wheel torque: a diverged filter.
@@ -91,7 +89,6 @@ class NDWheelStateModel(AbstractDesignModel):
             holds still) adds to lambda's predicted variance what brings t to
             t / (1 + t - c), about 1 for a jump; None (the default) adds none, and lambda
             is a plain random walk.
-        torque_jump: the same test's c for each wheel torque (a brake applied or released).
         q_lambda_coasting: lambda's random-walk intensity [1/s] while the tires coast, on
             top of q_lambda: nothing measures lambda then, and a friction change shows
             only when they work again. Weighted by a0^2 / (a0^2 + |dh/dlambda|^2), a0 =
@@ -110,7 +107,6 @@ class NDWheelStateModel(AbstractDesignModel):
     R: Float[Array, "5 5"]
     lambda_gate: Float[Array, ""]
     lambda_jump: float | None = eqx.field(static=True)
-    torque_jump: float | None = eqx.field(static=True)
     q_lambda_coasting: float | None = eqx.field(static=True)
     coasting_sensitivity: float = eqx.field(static=True)
 
@@ -128,7 +124,6 @@ class NDWheelStateModel(AbstractDesignModel):
         R=tuple(DEFAULT_R0[i] for i in _SENSOR_ROWS),
         lambda_gate: ScalarLike = 0.0,
         lambda_jump: float | None = None,
-        torque_jump: float | None = None,
         q_lambda_coasting: float | None = None,
         coasting_sensitivity: float = 0.1,
     ):
@@ -147,10 +142,6 @@ class NDWheelStateModel(AbstractDesignModel):
             check_positive("lambda_jump", lambda_jump)
             lambda_jump = float(lambda_jump)
         self.lambda_jump = lambda_jump
-        if torque_jump is not None:
-            check_positive("torque_jump", torque_jump)
-            torque_jump = float(torque_jump)
-        self.torque_jump = torque_jump
         if q_lambda_coasting is not None:
             check_positive("q_lambda_coasting", q_lambda_coasting, allow_zero=True)
             q_lambda_coasting = float(q_lambda_coasting)
@@ -253,36 +244,34 @@ class NDWheelStateModel(AbstractDesignModel):
         return jnp.ones_like(x).at[_LAMBDA].set(factor)
 
     def adaptive_noise(self, x, P, u, dt, meas, info):
-        extra = jnp.zeros_like(x)
-        # A friction change is a jump of lambda, and a brake applied or released one of the
-        # wheel torques, which their small random walks cannot follow. The score of this
-        # sample's innovation along a state's sensitivity h tests for one:
-        # t = (h' S^-1 y)^2 / (h' S^-1 h) is chi-square(1) while the state holds still. A
+        # A friction change is a jump of lambda, which its small random walk cannot follow.
+        # The score of this sample's innovation y along lambda's sensitivity h tests for one:
+        # t = (h' S^-1 y)^2 / (h' S^-1 h) is chi-square(1) while lambda holds still. A
         # variance q on it turns t into t / (1 + q h' S^-1 h); q = (t - c) / (h' S^-1 h)
         # above the threshold c leaves t' = t / (1 + t - c), about 1 for a jump: the
-        # prediction widens by what the innovation shows, and not at all below c.
-        thresholds = (self.lambda_jump, self.torque_jump, self.torque_jump)
-        tests = [(i, c) for i, c in zip(_JUMPING, thresholds, strict=True) if c is not None]
-        if tests:
-            index = np.array([i for i, _ in tests])
-            threshold = jnp.array([c for _, c in tests], dtype=x.dtype)
-            Hj = meas.H[:, index]
-            S_inv_H = cho_solve_unrolled(cholesky_unrolled(info.innovation_cov), Hj)
-            information = jnp.sum(Hj * S_inv_H, axis=0)
-            score = info.innovation @ S_inv_H
+        # prediction widens by what the innovation shows, and not at all below c. (A wheel
+        # torque's step shows only through the wheel speed it spins, 0.2 rad/s a sample at
+        # 1 kHz for the thesis' brake release against the noise's 0.1: one sample cannot
+        # tell it from noise.)
+        extra = jnp.zeros((x.shape[0],) * 2, x.dtype)
+        if self.lambda_jump is not None:
+            h = meas.H[:, _LAMBDA]
+            S_inv_h = cho_solve_unrolled(cholesky_unrolled(info.innovation_cov), h[:, None])[:, 0]
+            information = h @ S_inv_h
             positive = information > 0
             safe = jnp.where(positive, information, 1.0)
-            t = score**2 / safe
-            q = jnp.where(positive, jnp.maximum(t - threshold, 0.0) / safe, 0.0)
-            extra = extra.at[index].set(q)
+            t = (info.innovation @ S_inv_h) ** 2 / safe
+            q = jnp.where(positive, jnp.maximum(t - self.lambda_jump, 0.0) / safe, 0.0)
+            extra = extra.at[_LAMBDA, _LAMBDA].set(q)
         # While the tires coast nothing measures lambda, and a change there shows only when
         # they work again: its variance grows by the walk q_lambda_coasting, weighted by
         # a0^2 / (a0^2 + |dh/dlambda|^2) (1 coasting, ~0 while the accelerometers see it).
         if self.q_lambda_coasting is not None:
             sensitivity2 = jnp.sum(meas.H[:, _LAMBDA] ** 2)
             a0 = self.coasting_sensitivity**2
-            extra = extra.at[_LAMBDA].add(dt * self.q_lambda_coasting * a0 / (a0 + sensitivity2))
-        return None if not tests and self.q_lambda_coasting is None else extra
+            walk = dt * self.q_lambda_coasting * a0 / (a0 + sensitivity2)
+            extra = extra.at[_LAMBDA, _LAMBDA].add(walk)
+        return None if self.lambda_jump is None and self.q_lambda_coasting is None else extra
 
 
 def _unit(x, i):
