@@ -280,7 +280,9 @@ def test_nd_jump_test_widens_the_prediction_by_what_the_innovation_shows(traj):
         z = jnp.asarray(z)
         _, _, extra = terms(P, z)
         extra = np.asarray(extra)
-        assert np.all(extra >= 0) and np.all(extra[:9] == 0)
+        # Lambda's variance only: a (12, 12) matrix with one entry.
+        assert np.all(extra[np.arange(12) != 9] == 0) and np.all(extra[:, np.arange(12) != 9] == 0)
+        extra = np.diag(extra)
         t = score(P, z, 9)
         assert (t > c) == jumps and (extra[9] > 0) == jumps
         if jumps:
@@ -319,6 +321,9 @@ def test_nd_lambda_walks_while_the_tires_coast_and_not_while_they_work(traj):
 
     coasting = np.asarray(extra(rolling, jnp.zeros(1)))
     working = np.asarray(extra(braking, traj.inputs[PROBE, :1]))
-    assert np.all(coasting[np.arange(12) != 9] == 0) and np.all(working[np.arange(12) != 9] == 0)
+    others = np.arange(12) != 9
+    for m in (coasting, working):
+        assert np.all(m[others] == 0) and np.all(m[:, others] == 0)
+    coasting, working = np.diag(coasting), np.diag(working)
     assert math.isclose(coasting[9], dt * DEFAULT_ND_Q_LAMBDA_COASTING, rel_tol=1e-6)
     assert 0 <= working[9] < 1e-3 * coasting[9]
