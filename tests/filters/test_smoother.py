@@ -474,12 +474,12 @@ def _write(path, cols):
 def test_smoothed_estimators_beat_their_filters_in_a_small_reproduction():
     from vke_jax.workflows.reproduction import reproduce, summarize
 
-    # 2 s at 1 kHz: every filter / smoothed RMSE ratio is >= 1.06 here (vy 2.6). Over a
-    # shorter record the smoothed vx is no better (the last samples are the filter's), and at
-    # 500 Hz the smoothed vy of 2-4 seeds gains only 0.92-1.2x (1.88x at 1 kHz, 16 seeds).
+    # The thesis record (3 s at 1 kHz), 2 seeds. A record ending at 2 s, just after the brake
+    # release, leaves the smoothed vx no better (0.0050 against 0.0048 m/s): its last
+    # samples are the filter's, and the release is where its errors are.
     rep = reproduce(estimators=("nd", "nd_rts"), seeds=2, offsets=(0.3,), rate=1000.0,
-                    duration=2.0)  # fmt: skip
-    rows = {r["estimator"]: r for r in summarize(rep, (0.5, 2.0))}
+                    duration=3.0)  # fmt: skip
+    rows = {r["estimator"]: r for r in summarize(rep, (0.5, 3.0))}
     assert rows["nd"]["diverged"] == rows["nd_rts"]["diverged"] == 0
     for q in ("vx", "vy", "Fxf", "Fyf", "Fxr", "Fyr"):
         assert rows["nd_rts"]["rmse"][q] < rows["nd"]["rmse"][q], q

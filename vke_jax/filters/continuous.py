@@ -197,7 +197,7 @@ def _pieces(model, x, u_dyn, u_meas, z, dt):
     fx = model.dynamics(x, u_dyn)
     A = jax.jacfwd(model.dynamics)(x, u_dyn)
     L = model.noise_input(x, u_dyn)
-    G = L @ model.process_noise() @ L.T
+    G = L @ model.continuous_process_noise() @ L.T
     Sigma_u = model.input_noise()
     if Sigma_u is not None:
         B = jax.jacfwd(model.dynamics, argnums=1)(x, u_dyn)

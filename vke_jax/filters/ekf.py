@@ -84,6 +84,11 @@ class AbstractDesignModel(eqx.Module):
     def process_noise(self) -> Float[Array, "q q"]:
         """Q: spectral density of the white process noise w (x_dot = f + L w)."""
 
+    def continuous_process_noise(self) -> Float[Array, "q q"]:
+        """Q for the continuous-time mode (`filters.continuous`), which has no sample to
+        choose an `adaptive_noise` from: by default `process_noise()`."""
+        return self.process_noise()
+
     @abc.abstractmethod
     def measurement_noise(self) -> Float[Array, "m m"]:
         """R: per-sample covariance of the measurement noise."""

@@ -200,6 +200,13 @@ class NDWheelStateModel(AbstractDesignModel):
     def process_noise(self):
         return self.Q
 
+    def continuous_process_noise(self):
+        # The continuous-time mode has no jump test and no coasting walk (`adaptive_noise`):
+        # lambda walks there at the coasting rate all the time, as the default did before.
+        if self.q_lambda_coasting is None:
+            return self.Q
+        return self.Q.at[_LAMBDA, _LAMBDA].max(self.q_lambda_coasting)
+
     def measurement_noise(self):
         return self.R
 
