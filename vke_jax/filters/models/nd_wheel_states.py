@@ -275,8 +275,8 @@ class NDWheelStateModel(AbstractDesignModel):
         # a0^2 / (a0^2 + |dh/dlambda|^2) (1 coasting, ~0 while the accelerometers see it).
         if self.q_lambda_coasting is not None:
             sensitivity2 = jnp.sum(meas.H[:, _LAMBDA] ** 2)
-            a0 = self.coasting_sensitivity**2
-            walk = dt * self.q_lambda_coasting * a0 / (a0 + sensitivity2)
+            a0_squared = self.coasting_sensitivity**2
+            walk = dt * self.q_lambda_coasting * a0_squared / (a0_squared + sensitivity2)
             extra = extra.at[_LAMBDA, _LAMBDA].add(walk)
         return None if self.lambda_jump is None and self.q_lambda_coasting is None else extra
 
