@@ -310,7 +310,7 @@ class JumpingModel(LinearModel):
 
     weight: jax.Array
 
-    def adaptive_noise(self, x, P, u, dt, meas, info):
+    def adaptive_noise(self, x, P, u, dt, meas, info, chol):
         return jnp.diag(self.weight * meas.innovation[0] ** 2)
 
 

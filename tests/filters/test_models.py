@@ -266,8 +266,8 @@ def test_nd_jump_test_widens_the_prediction_by_what_the_innovation_shows(traj):
     @jax.jit
     def terms(P, z):
         meas = masked_measurement(model, x, u, z)
-        _, info = innovation_terms(P, meas)
-        return meas, info, model.adaptive_noise(x, P, u, 0.0, meas, info)
+        chol, info = innovation_terms(P, meas)
+        return meas, info, model.adaptive_noise(x, P, u, 0.0, meas, info, chol)
 
     def score(P, z, i):
         meas, info, _ = terms(P, z)
@@ -291,9 +291,10 @@ def test_nd_jump_test_widens_the_prediction_by_what_the_innovation_shows(traj):
             assert t > 50 and t_after < 1.5
     # Off by default (None): the plain random walk.
     meas, info, _ = terms(P, jnp.asarray(dropped))
+    chol = jnp.linalg.cholesky(info.innovation_cov)
     assert (
         default_nd_model(lambda_jump=None, q_lambda_coasting=None).adaptive_noise(
-            x, P, u, 0.0, meas, info
+            x, P, u, 0.0, meas, info, chol
         )
         is None
     )
@@ -316,8 +317,8 @@ def test_nd_lambda_walks_while_the_tires_coast_and_not_while_they_work(traj):
     @jax.jit
     def extra(x, u):
         meas = masked_measurement(model, x, u, model.measurement(x, u))
-        _, info = innovation_terms(P, meas)
-        return model.adaptive_noise(x, P, u, jnp.asarray(dt), meas, info)
+        chol, info = innovation_terms(P, meas)
+        return model.adaptive_noise(x, P, u, jnp.asarray(dt), meas, info, chol)
 
     coasting = np.asarray(extra(rolling, jnp.zeros(1)))
     working = np.asarray(extra(braking, traj.inputs[PROBE, :1]))

@@ -174,6 +174,7 @@ class AbstractDesignModel(eqx.Module):
         dt: Float[Array, ""],
         meas: MaskedMeasurement,
         info: UpdateInfo,
+        chol: Float[Array, "m m"],
     ) -> Float[Array, "n n"] | None:
         """Extra prior covariance for this sample, chosen from what the sample shows, or None
         (the default: the process noise alone).
@@ -186,10 +187,11 @@ class AbstractDesignModel(eqx.Module):
         only while nothing measures the parameter. The filter adds the (n, n) result to the
         predicted P before the gain, the reported innovation covariance, the NIS and the
         likelihood are computed, and the smoother sees it as that sample's process noise.
-        `dt`: the interval since the previous sample [s] (0 at the first). `meas`, `info`:
-        the sample's measurement linearised at x and its innovation moments with P (before
-        the extra covariance). It must be symmetric positive semi-definite. The
-        continuous-time mode (`filters.continuous`) ignores it.
+        `dt`: the interval since the previous sample [s] (0 at the first). `meas`, `info`,
+        `chol`: the sample's measurement linearised at x, its innovation moments with P
+        (before the extra covariance) and the Cholesky factor of their S. The result must
+        be symmetric positive semi-definite. The continuous-time mode (`filters.continuous`)
+        ignores it.
         """
         return None
 
@@ -448,7 +450,7 @@ def _prior_terms(model, x, P, z, u, dt) -> tuple[Array, _Prior]:
     `adaptive_noise` for this sample, if any."""
     meas = masked_measurement(model, x, u, z)
     chol, info = innovation_terms(P, meas)
-    extra = model.adaptive_noise(x, P, u, jnp.asarray(dt, x.dtype), meas, info)
+    extra = model.adaptive_noise(x, P, u, jnp.asarray(dt, x.dtype), meas, info, chol)
     if extra is not None:
         P = P + extra
         chol, info = innovation_terms(P, meas)

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..._checks import as_covariance, as_noise_density, check_positive
-from ..._linalg import cho_solve_unrolled, cholesky_unrolled
+from ..._linalg import cho_solve_unrolled
 from ..._types import Array, Float, ScalarLike
 from ...vehicle.body import planar_accelerations
 from ...vehicle.params import DEFAULT_R0, BurckhardtParams, VehicleParams
@@ -250,7 +250,7 @@ class NDWheelStateModel(AbstractDesignModel):
         factor = jnp.where(total > 0, signal / jnp.where(total > 0, total, 1.0), 1.0)
         return jnp.ones_like(x).at[_LAMBDA].set(factor)
 
-    def adaptive_noise(self, x, P, u, dt, meas, info):
+    def adaptive_noise(self, x, P, u, dt, meas, info, chol):
         # A friction change is a jump of lambda, which its small random walk cannot follow.
         # The score of this sample's innovation y along lambda's sensitivity h tests for one:
         # t = (h' S^-1 y)^2 / (h' S^-1 h) is chi-square(1) while lambda holds still. A
@@ -263,7 +263,7 @@ class NDWheelStateModel(AbstractDesignModel):
         extra = jnp.zeros((x.shape[0],) * 2, x.dtype)
         if self.lambda_jump is not None:
             h = meas.H[:, _LAMBDA]
-            S_inv_h = cho_solve_unrolled(cholesky_unrolled(info.innovation_cov), h[:, None])[:, 0]
+            S_inv_h = cho_solve_unrolled(chol, h[:, None])[:, 0]
             information = h @ S_inv_h
             positive = information > 0
             safe = jnp.where(positive, information, 1.0)
