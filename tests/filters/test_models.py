@@ -257,7 +257,7 @@ def test_nd_jump_test_widens_the_prediction_by_what_the_innovation_shows(traj):
     from vke_jax.filters._innovation import innovation_terms, masked_measurement
 
     c = 25.0
-    model = default_nd_model(lambda_jump=c)
+    model = default_nd_model(lambda_jump=c, torque_jump=None)
     x = get_estimator("nd").truth_states(traj)[PROBE]
     u = traj.inputs[PROBE, :1]
     P = jnp.diag(jnp.array([1e-6] * 7 + [1e-4, 1e-4, 1e-4, 1e2, 1e2]))
@@ -293,7 +293,7 @@ def test_nd_jump_test_widens_the_prediction_by_what_the_innovation_shows(traj):
     meas, info, _ = terms(P, jnp.asarray(dropped))
     chol = jnp.linalg.cholesky(info.innovation_cov)
     assert (
-        default_nd_model(lambda_jump=None, q_lambda_coasting=None).adaptive_noise(
+        default_nd_model(lambda_jump=None, q_lambda_coasting=None, torque_jump=None).adaptive_noise(
             x, P, u, 0.0, meas, info, chol
         )
         is None
@@ -302,12 +302,56 @@ def test_nd_jump_test_widens_the_prediction_by_what_the_innovation_shows(traj):
         default_nd_model(lambda_jump=0.0)
 
 
+def test_nd_torque_jump_test_widens_the_wheel_speed_and_its_torque(traj):
+    """A wheel speed running away from its prediction (a brake released) widens that wheel's
+    speed by the q its score asks for and its torque by q (Iw / dt)^2; noise-sized
+    innovations and the other wheel get nothing."""
+    from vke_jax.estimators import DEFAULT_ND_TORQUE_JUMP_THRESHOLD, default_nd_model
+    from vke_jax.estimators.registry import get_estimator
+    from vke_jax.filters._innovation import innovation_terms, masked_measurement
+
+    c = DEFAULT_ND_TORQUE_JUMP_THRESHOLD
+    model = default_nd_model(lambda_jump=None, q_lambda_coasting=None)
+    x = get_estimator("nd").truth_states(traj)[PROBE]
+    u = traj.inputs[PROBE, :1]
+    P = jnp.diag(jnp.array([1e-6] * 7 + [1e-4, 1e-4, 1e-4, 1e2, 1e2]))
+    dt = 1e-3
+    h = np.asarray(model.measurement(x, u))
+
+    @jax.jit
+    def terms(P, z):
+        meas = masked_measurement(model, x, u, z)
+        chol, info = innovation_terms(P, meas)
+        return meas, info, model.adaptive_noise(x, P, u, jnp.asarray(dt), meas, info, chol)
+
+    def score(P, z, i):
+        meas, info, _ = terms(P, z)
+        S_inv_h = np.linalg.solve(np.asarray(info.innovation_cov), np.asarray(meas.H)[:, i])
+        return float(np.asarray(info.innovation) @ S_inv_h) ** 2 / float(meas.H[:, i] @ S_inv_h)
+
+    sigma = float(np.sqrt(model.R[0, 0]))  # the front wheel speed's noise [rad/s]
+    others = np.array([i not in (7, 10) for i in range(12)])
+    for offset, jumps in ((1.0 * sigma, False), (8.0 * sigma, True)):
+        z = jnp.asarray(h).at[0].add(offset)  # the front wheel faster than predicted
+        extra = np.asarray(terms(P, z)[2])
+        assert np.all(extra[others] == 0) and np.all(extra[:, others] == 0)
+        t = score(P, z, 7)
+        assert (t > c) == jumps and (extra[7, 7] > 0) == jumps
+        if jumps:
+            assert math.isclose(extra[10, 10], extra[7, 7] * (model.vehicle.Iw / dt) ** 2,
+                                rel_tol=1e-12)  # fmt: skip
+            t_after = score(P.at[7, 7].add(extra[7, 7]), z, 7)
+            assert math.isclose(t_after, t / (1 + t - c), rel_tol=1e-8)
+    with pytest.raises(ValueError, match="torque_jump"):
+        default_nd_model(torque_jump=-1.0)
+
+
 def test_nd_lambda_walks_while_the_tires_coast_and_not_while_they_work(traj):
     from vke_jax.estimators import DEFAULT_ND_Q_LAMBDA_COASTING, default_nd_model
     from vke_jax.estimators.registry import get_estimator
     from vke_jax.filters._innovation import innovation_terms, masked_measurement
 
-    model = default_nd_model(lambda_jump=None)
+    model = default_nd_model(lambda_jump=None, torque_jump=None)
     braking = get_estimator("nd").truth_states(traj)[PROBE]
     # Straight ahead, the wheels rolling free: no slip, no force, nothing sees lambda.
     rolling = braking.at[1:3].set(0.0).at[7:9].set(braking[0] / model.vehicle.Rw)

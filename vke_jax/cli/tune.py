@@ -9,7 +9,8 @@ from .._constants import ESTIMATE_NAMES, WINDOW
 from ..estimators import estimator_names, get_estimator
 from ..io import ensure_writable_dir, save_filter_params, staged_dir, write_json
 from ..vehicle.magic_formula import coefficient_names
-from ..workflows.tuning import INIT_KEYS, TUNE_TARGETS, run_tuning
+from ..vehicle.maneuvers import MANEUVERS
+from ..workflows.tuning import INIT_KEYS, LOSS_KINDS, TUNE_TARGETS, run_tuning
 from ..workflows.tuning.presets import DEFAULT_TIRE_KEYS
 from ._args import parse_names
 from ._log_files import add_vehicle_argument, vehicle_options
@@ -23,9 +24,10 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         NAME,
         help="tune noise covariances, Burckhardt coefficients or lambda noise by gradient",
-        description="Simulate the thesis manoeuvre, draw training and held-out noise seeds, "
-        "and tune the chosen leaves of a filter's design model (LS, ND, ...) with Adam "
-        "through the whole filter. Writes params.json, report.json and tuning.png.",
+        description="Simulate the thesis manoeuvre (or --maneuvers), draw training and "
+        "held-out noise seeds, and tune the chosen leaves of a filter's design model (LS, "
+        "ND, ...) with Adam through the whole filter. Writes params.json, report.json and "
+        "tuning.png.",
     )
     p.add_argument("--filter", required=True,
                    help="the registered filter estimator to tune (one with a design model: "
@@ -33,7 +35,18 @@ def add_parser(subparsers) -> None:
     p.add_argument("--tune", required=True, type=_targets,
                    help=f"comma-separated targets from {', '.join(TUNE_TARGETS)} (tire: the "
                    "--tire file's --tire-coefficients, written as tire.tir)")  # fmt: skip
-    p.add_argument("--loss", choices=("rmse", "nll", "nees"), default="rmse")
+    p.add_argument(
+        "--loss",
+        choices=LOSS_KINDS,
+        default="rmse",
+        help="rmse (against the truth), nll (of the innovations), nees (the "
+        "reported quantities' mean (error / std)^2 against 1) or anees (log of the "
+        "ANEES over the states with a truth against their number); default rmse",
+    )
+    p.add_argument("--maneuvers", type=_maneuvers, default=("thesis",),
+                   help="comma-separated manoeuvres to tune on at once, each with the same "
+                   f"seeds, the loss the mean of theirs (from {', '.join(MANEUVERS)}; "
+                   "default thesis)")  # fmt: skip
     p.add_argument("--init", type=_init, default={},
                    help="starting values, e.g. c1=0.8,c2=20,c3=0.3 or q_lambda=1e-4; with "
                    "--tire, .tir coefficients start the filter's tyre (e.g. PKY1=-12.3) while "
@@ -75,6 +88,16 @@ def add_parser(subparsers) -> None:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=run)
+
+
+def _maneuvers(text: str) -> tuple[str, ...]:
+    values = parse_names(text)
+    bad = [v for v in values if v not in MANEUVERS]
+    if bad or not values or len(set(values)) < len(values):
+        raise argparse.ArgumentTypeError(
+            f"need distinct manoeuvres from {', '.join(MANEUVERS)}, got {text!r}"
+        )
+    return values
 
 
 def _targets(text: str) -> tuple[str, ...]:
@@ -200,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
         learning_rate=args.lr, e=args.e, rate=args.rate, duration=args.duration,
         progress=not args.no_progress, log=print, tire=tire,
         tire_keys=args.tire_coefficients, vehicle=vehicle,
-        plant_tire=None if tire is not None else vehicle_tire,
+        plant_tire=None if tire is not None else vehicle_tire, maneuvers=args.maneuvers,
     )  # fmt: skip
     result, report = outcome.result, outcome.report
     if vehicle_record is not None:  # --vehicle: the car the plant and the filter ran with

@@ -46,9 +46,9 @@ DEFAULT_ND_Q_LAMBDA = 0.01
 # --loss nees --train-seeds 4 --test-seeds 2 --steps 15` from a grid point over the thesis
 # manoeuvre, the step steer, the sine with dwell and the friction step, rounded to two
 # digits (docs/model.md, "Honest uncertainty", gives the provenance).
-DEFAULT_ND_Q = {"vx": 2.9e-6, "vy": 1.7e-5, "r": 1.1e-6, "z_s": 3.2e-10, "z_s_dot": 3.1e-9,
+DEFAULT_ND_Q = {"vx": 3e-7, "vy": 2e-6, "r": 1e-7, "z_s": 3.2e-10, "z_s_dot": 3.1e-9,
                 "theta": 3.1e-10, "theta_dot": 3.0e-9, "omega_f": 1e-8, "omega_r": 1e-8,
-                "lam": 2.2e-5, "tau_f": 3.5e4, "tau_r": 3.5e4}  # fmt: skip
+                "lam": 2e-6, "tau_f": 2e4, "tau_r": 2e4}  # fmt: skip
 # k of lambda's gain factor in the default ND filter (`NDWheelStateModel.gain_scale`):
 # lambda takes half its optimal gain where its sensitivity is 3 of its standard deviations.
 # Without it the coasting after the thesis manoeuvre's release pulls lambda down by the
@@ -64,6 +64,7 @@ DEFAULT_ND_LAMBDA_GATE = 3.0
 # uncertainty"). 25 and 50 gave the same numbers on the four manoeuvres; 16 fired falsely
 # and tripled the thesis manoeuvre's lambda error.
 DEFAULT_ND_JUMP_THRESHOLD = 25.0
+DEFAULT_ND_TORQUE_JUMP_THRESHOLD = 16.0
 # Lambda's random walk while the tires coast [1/s] and the sensitivity below which they count
 # as coasting [m/s^2 per unit lambda] (`NDWheelStateModel.q_lambda_coasting`): nothing measures
 # the friction then, so its std must widen until the tires work again. 0.2 is the walk the
@@ -103,6 +104,7 @@ def default_nd_model(**kwargs) -> NDWheelStateModel:
     kwargs.setdefault("Q", tuple(DEFAULT_ND_Q[n] for n in WHEEL_STATE_NAMES))
     kwargs.setdefault("lambda_gate", DEFAULT_ND_LAMBDA_GATE)
     kwargs.setdefault("lambda_jump", DEFAULT_ND_JUMP_THRESHOLD)
+    kwargs.setdefault("torque_jump", DEFAULT_ND_TORQUE_JUMP_THRESHOLD)
     kwargs.setdefault("q_lambda_coasting", DEFAULT_ND_Q_LAMBDA_COASTING)
     kwargs.setdefault("coasting_sensitivity", DEFAULT_ND_COASTING_SENSITIVITY)
     return NDWheelStateModel(**kwargs)

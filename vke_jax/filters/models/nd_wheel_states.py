@@ -89,6 +89,11 @@ class NDWheelStateModel(AbstractDesignModel):
             holds still) adds to lambda's predicted variance what brings t to
             t / (1 + t - c), about 1 for a jump; None (the default) adds none, and lambda
             is a plain random walk.
+        torque_jump: c [-] of the same test on each wheel speed, for a step of its wheel
+            torque (a brake applied or released): above c the wheel speed's predicted
+            variance grows by the q the test gives and the torque's by q (Iw / dt)^2, the
+            torque step that spins the wheel so in one interval. None: the torques are
+            plain random walks.
         q_lambda_coasting: lambda's random-walk intensity [1/s] while the tires coast, on
             top of q_lambda: nothing measures lambda then, and a friction change shows
             only when they work again. Weighted by a0^2 / (a0^2 + |dh/dlambda|^2), a0 =
@@ -109,6 +114,7 @@ class NDWheelStateModel(AbstractDesignModel):
     lambda_jump: float | None = eqx.field(static=True)
     q_lambda_coasting: float | None = eqx.field(static=True)
     coasting_sensitivity: float = eqx.field(static=True)
+    torque_jump: float | None = eqx.field(static=True)
 
     def __init__(
         self,
@@ -126,6 +132,7 @@ class NDWheelStateModel(AbstractDesignModel):
         lambda_jump: float | None = None,
         q_lambda_coasting: float | None = None,
         coasting_sensitivity: float = 0.1,
+        torque_jump: float | None = None,
     ):
         self.vehicle = VehicleParams() if vehicle is None else vehicle
         self.tire = BurckhardtParams() if tire is None else tire
@@ -148,6 +155,10 @@ class NDWheelStateModel(AbstractDesignModel):
         self.q_lambda_coasting = q_lambda_coasting
         check_positive("coasting_sensitivity", coasting_sensitivity)
         self.coasting_sensitivity = float(coasting_sensitivity)
+        if torque_jump is not None:
+            check_positive("torque_jump", torque_jump)
+            torque_jump = float(torque_jump)
+        self.torque_jump = torque_jump
 
     @property
     def state_names(self):
@@ -252,23 +263,12 @@ class NDWheelStateModel(AbstractDesignModel):
 
     def adaptive_noise(self, x, P, u, dt, meas, info, chol):
         # A friction change is a jump of lambda, which its small random walk cannot follow.
-        # The score of this sample's innovation y along lambda's sensitivity h tests for one:
-        # t = (h' S^-1 y)^2 / (h' S^-1 h) is chi-square(1) while lambda holds still. A
-        # variance q on it turns t into t / (1 + q h' S^-1 h); q = (t - c) / (h' S^-1 h)
-        # above the threshold c leaves t' = t / (1 + t - c), about 1 for a jump: the
-        # prediction widens by what the innovation shows, and not at all below c. (A wheel
-        # torque's step shows only through the wheel speed it spins, 0.2 rad/s a sample at
-        # 1 kHz for the thesis' brake release against the noise's 0.1: one sample cannot
-        # tell it from noise.)
+        # The score of this sample's innovation y along lambda's sensitivity h tests for one
+        # (`_jump_variance`); above the threshold the prediction widens by what the
+        # innovation shows, and not at all below it.
         extra = jnp.zeros((x.shape[0],) * 2, x.dtype)
         if self.lambda_jump is not None:
-            h = meas.H[:, _LAMBDA]
-            S_inv_h = cho_solve_unrolled(chol, h[:, None])[:, 0]
-            information = h @ S_inv_h
-            positive = information > 0
-            safe = jnp.where(positive, information, 1.0)
-            t = (info.innovation @ S_inv_h) ** 2 / safe
-            q = jnp.where(positive, jnp.maximum(t - self.lambda_jump, 0.0) / safe, 0.0)
+            q = _jump_variance(meas.H[:, _LAMBDA], chol, info.innovation, self.lambda_jump)
             extra = extra.at[_LAMBDA, _LAMBDA].set(q)
         # While the tires coast nothing measures lambda, and a change there shows only when
         # they work again: its variance grows by the walk q_lambda_coasting, weighted by
@@ -278,7 +278,36 @@ class NDWheelStateModel(AbstractDesignModel):
             a0_squared = self.coasting_sensitivity**2
             walk = dt * self.q_lambda_coasting * a0_squared / (a0_squared + sensitivity2)
             extra = extra.at[_LAMBDA, _LAMBDA].add(walk)
-        return None if self.lambda_jump is None and self.q_lambda_coasting is None else extra
+        # A wheel torque's step (a brake applied or released) is invisible to h, which does
+        # not depend on the torques: it shows as the wheel speed running away from its
+        # prediction, 0.2 rad/s a sample for the thesis' release at 1 kHz against the
+        # noise's 0.1, so the score along the wheel speed's sensitivity crosses the
+        # threshold a few samples after the step. The variance q it asks for on the wheel
+        # speed is then also given to the torque that would have spun it so in one interval,
+        # q (Iw / dt)^2: the torque's walk can stay small where the torques hold still.
+        if self.torque_jump is not None:
+            lever2 = jnp.where(dt > 0, (self.vehicle.Iw / jnp.where(dt > 0, dt, 1.0)) ** 2, 0.0)
+            for wheel, torque in ((7, 10), (8, 11)):
+                q = _jump_variance(meas.H[:, wheel], chol, info.innovation, self.torque_jump)
+                extra = extra.at[wheel, wheel].add(q).at[torque, torque].add(q * lever2)
+        if self.lambda_jump is None and self.q_lambda_coasting is None and self.torque_jump is None:
+            return None
+        return extra
+
+
+def _jump_variance(h, chol, innovation, threshold):
+    """The variance that a jump along sensitivity h (m,) needs to explain the innovation.
+
+    t = (h' S^-1 y)^2 / (h' S^-1 h) is chi-square(1) while nothing jumps. A variance q along
+    h turns it into t / (1 + q h' S^-1 h); q = (t - c) / (h' S^-1 h) above the threshold c
+    leaves t / (1 + t - c), about 1 for a jump. 0 below c, or where h is zero.
+    """
+    S_inv_h = cho_solve_unrolled(chol, h[:, None])[:, 0]
+    information = h @ S_inv_h
+    positive = information > 0
+    safe = jnp.where(positive, information, 1.0)
+    t = (innovation @ S_inv_h) ** 2 / safe
+    return jnp.where(positive, jnp.maximum(t - threshold, 0.0) / safe, 0.0)
 
 
 def _unit(x, i):

@@ -23,6 +23,12 @@ the parameters are the estimator's design model, the loss runs
 - "nees": a consistency loss, (mean normalised error squared / k - 1)^2 over the k reported
   quantities with their filter standard deviations (the diagonal NEES), which pushes the
   filter's covariance to match its actual errors.
+- "anees": the consistency of the whole state, log(ANEES / n)^2 with the ANEES over the n
+  states that have a truth (`nees_states`, with their full covariance: what `vke
+  montecarlo` reports), over the window and the seeds. The log weighs a filter twice too
+  confident like one twice too cautious, so that on several manoeuvres at once (stacked
+  batches, `stack_batches`; the loss is the mean over them) those on either side of
+  consistency pull alike.
 
 Gradients flow through the `lax.scan` of the filter, whose step is `jax.checkpoint`ed
 (`FilterOptions(checkpoint=True)`, the default), so the reverse pass stores one carry per
@@ -30,10 +36,10 @@ sample instead of every intermediate.
 
 Modules: `transforms` (Trainable and the transforms), `losses` (make_loss, student_t_nll,
 ROBUST_ND_NLL), `fitting` (fit, fit_in_background, FitResult), `batches` (TuningBatch,
-tuning_batches, held_out_runs, held_out_rmse, format_rmse_table), `presets` (the targets,
-starting models and NLL settings of `vke tune`, by the model's capabilities) and `session`
-(`run_tuning`, the whole `vke tune` workflow, and its report). Every public name is
-re-exported here.
+stack_batches, tuning_batches, held_out_runs, held_out_rmse, format_rmse_table), `presets`
+(the targets, starting models and NLL settings of `vke tune`, by the model's capabilities)
+and `session` (`run_tuning`, the whole `vke tune` workflow, and its report). Every public
+name is re-exported here.
 """
 
 from .batches import (
@@ -41,11 +47,13 @@ from .batches import (
     format_rmse_table,
     held_out_rmse,
     held_out_runs,
+    stack_batches,
     tuning_batches,
 )
 from .fitting import FitResult, fit, fit_in_background, value_and_grad_of
 from .losses import (
     DEFAULT_SCALES,
+    LOSS_KINDS,
     ROBUST_ND_NLL,
     make_loss,
     smoothing_width,
@@ -75,6 +83,7 @@ from .transforms import (
 __all__ = [
     "DEFAULT_SCALES",
     "INIT_KEYS",
+    "LOSS_KINDS",
     "ROBUST_ND_NLL",
     "TUNE_TARGETS",
     "FitResult",
@@ -99,6 +108,7 @@ __all__ = [
     "run_tuning",
     "scale_tire_to_unit_c1",
     "smoothing_width",
+    "stack_batches",
     "student_t_nll",
     "tire_coefficients",
     "tunable_estimator",

@@ -1,5 +1,5 @@
-"""Tuning data (the thesis manoeuvre with training and held-out noise seeds) and held-out
-figures of an estimator on it."""
+"""Tuning data (the thesis manoeuvre, or several, with training and held-out noise seeds) and
+held-out figures of an estimator on it."""
 
 from collections.abc import Mapping, Sequence
 
@@ -12,7 +12,7 @@ from ..._constants import ESTIMATE_NAMES, WINDOW
 from ..._types import Array, Float
 from ...estimators import AbstractEstimator, get_estimator, truth_of
 from ...evaluation.metrics import rmse, window_mask
-from ...vehicle.maneuvers import ThesisManeuver
+from ...vehicle.maneuvers import AbstractManeuver, ThesisManeuver
 from ...vehicle.params import BurckhardtParams, VehicleParams
 from ...vehicle.plant import Trajectory, simulate
 from ...vehicle.sensors import sample_sensors
@@ -20,17 +20,46 @@ from .transforms import float_leaves_as_arrays
 
 
 class TuningBatch(eqx.Module):
-    """Data to tune on: one true trajectory and S noisy sensor records with offsets.
+    """Data to tune on: one true trajectory and S noisy sensor records with offsets, or M
+    of them stacked (`stack_batches`: M manoeuvres of one length, a leading axis on every
+    leaf; a loss of `make_loss` is then the mean of its values on each).
 
     Attributes:
         traj: the true trajectory (its truth is used only by supervised losses).
-        z: (S, T, 5) sensor records [r, omega_f, omega_r, ax, ay].
-        e: (S,) initial offsets of the filters [m/s, m/s, rad/s].
+        z: (S, T, 5) sensor records [r, omega_f, omega_r, ax, ay], or (M, S, T, 5).
+        e: (S,) initial offsets of the filters [m/s, m/s, rad/s], or (M, S).
     """
 
     traj: Trajectory
-    z: Float[Array, "S T 5"]
-    e: Float[Array, " S"]
+    z: Float[Array, "*M S T 5"]
+    e: Float[Array, "*M S"]
+
+    @property
+    def maneuvers(self) -> int | None:
+        """M for stacked batches, None for a single one."""
+        return int(self.z.shape[0]) if self.z.ndim == 4 else None
+
+    def part(self, i: int) -> "TuningBatch":
+        """The i-th manoeuvre's batch of stacked batches (the batch itself if single)."""
+        if self.maneuvers is None:
+            return self
+        return jax.tree.map(lambda a: a[i], self)
+
+
+def stack_batches(batches: Sequence[TuningBatch]) -> TuningBatch:
+    """M single batches of equal shapes (one trajectory length, one seed count) as one.
+
+    Raises:
+        ValueError: no batch, a stacked one, or shapes that differ.
+    """
+    if not batches or any(b.maneuvers is not None for b in batches):
+        raise ValueError("stack_batches needs one or more single (unstacked) batches.")
+    shapes = {jax.tree.structure(b) for b in batches}
+    leaves = [tuple(np.shape(a) for a in jax.tree.leaves(b)) for b in batches]
+    if len(shapes) > 1 or len(set(leaves)) > 1:
+        raise ValueError("the batches differ in shape: give every manoeuvre the same rate, "
+                         "duration and number of seeds.")  # fmt: skip
+    return jax.tree.map(lambda *a: jnp.stack(a), *batches)
 
 
 def tuning_batches(
@@ -42,8 +71,9 @@ def tuning_batches(
     *,
     tire=None,
     vehicle: VehicleParams | None = None,
+    maneuver: AbstractManeuver | None = None,
 ) -> tuple[Trajectory, TuningBatch, TuningBatch]:
-    """The true run of the thesis manoeuvre and its training / held-out batches.
+    """The true run of a manoeuvre (the thesis') and its training / held-out batches.
 
     Args:
         n_train, n_test: seeds of each batch (training seeds 0.., held-out 1000..).
@@ -51,6 +81,8 @@ def tuning_batches(
         rate: sensor rate [Hz]. duration: run length [s].
         tire: the plant's tire law (default: the thesis' Burckhardt tire).
         vehicle: the plant's car (default: the thesis' `VehicleParams()`).
+        maneuver: the manoeuvre (default `ThesisManeuver()`); the same seeds for every
+            manoeuvre.
 
     Returns:
         (traj, train, test): the trajectory (T samples) and the two `TuningBatch`es,
@@ -58,7 +90,8 @@ def tuning_batches(
     """
     tire = BurckhardtParams() if tire is None else tire
     vehicle = VehicleParams() if vehicle is None else vehicle
-    traj = simulate(vehicle, tire, ThesisManeuver(), rate=rate, duration=duration)
+    maneuver = ThesisManeuver() if maneuver is None else maneuver
+    traj = simulate(vehicle, tire, maneuver, rate=rate, duration=duration)
 
     def batch(seeds):
         keys = jax.vmap(jax.random.key)(jnp.asarray(seeds))

@@ -1,5 +1,6 @@
 """Losses of the parameters of an estimator's design model: rmse, nll and nees."""
 
+import dataclasses
 from collections.abc import Callable, Mapping, Sequence
 
 import equinox as eqx
@@ -10,6 +11,7 @@ import numpy as np
 from ..._constants import ESTIMATE_NAMES, WINDOW
 from ..._types import Array, Float
 from ...estimators import AbstractEstimator, get_estimator, truth_of
+from ...evaluation import consistency
 from ...evaluation.metrics import window_mask
 from ...filters.ekf import FilterOptions
 from ...vehicle.sensors import check_smoothing_width, smooth_wheel_speeds
@@ -87,9 +89,14 @@ def student_t_nll(result, dof: float) -> Float[Array, " T"]:
     return 0.5 * logdet + 0.5 * (dof + m) * jnp.log1p(result.nis / dof) - norm
 
 
+LOSS_KINDS = ("rmse", "nll", "nees", "anees")
+
+
 def _check_loss_arguments(kind, est, quantities, dof, wheel_speed_smoothing) -> None:
-    if kind not in ("rmse", "nll", "nees"):
-        raise ValueError(f"loss must be 'rmse', 'nll' or 'nees', got {kind!r}.")
+    if kind not in LOSS_KINDS:
+        raise ValueError(f"loss must be one of {', '.join(LOSS_KINDS)}, got {kind!r}.")
+    if kind == "anees" and not est.nees_states:
+        raise ValueError(f"the anees loss needs states with a truth; {est.name} has none.")
     if dof is not None and (kind != "nll" or not np.isfinite(dof) or dof <= 0):
         raise ValueError(f"dof is for the 'nll' loss and must be finite and > 0, got {dof!r}.")
     if wheel_speed_smoothing != 1:
@@ -117,10 +124,11 @@ def make_loss(
 
     The parameters are the estimator's design model: the loss runs
     `estimator.replace(model=model).run_record(traj, z, e)` on each record of the batch
-    (a `TuningBatch`, S seeds), from the thesis prior with the batch's offsets.
+    (a `TuningBatch`, S seeds), from the thesis prior with the batch's offsets. On stacked
+    batches (`stack_batches`, M manoeuvres) it is the mean of the M manoeuvres' losses.
 
     Args:
-        kind: "rmse", "nll" or "nees" (see the package docstring).
+        kind: "rmse", "nll", "nees" or "anees" (see the package docstring).
         estimator: a registered name ("ls", "nd", ...) or an estimator with a design model.
         quantities: which of [vx, vy, r, Fxf, Fyf, Fxr, Fyr] the rmse/nees losses use.
         scales: RMSE scale per quantity (defaults `DEFAULT_SCALES`), in its SI unit.
@@ -139,7 +147,7 @@ def make_loss(
 
     Returns:
         loss(model, batch) -> () scalar: "rmse" dimensionless, "nll" nats per sample,
-        "nees" dimensionless.
+        "nees" and "anees" dimensionless.
 
     Raises:
         ValueError: an unknown loss, estimator or quantity, an estimator without a design
@@ -149,6 +157,8 @@ def make_loss(
     _check_loss_arguments(kind, est, quantities, dof, wheel_speed_smoothing)
     if options is not None:
         est = est.replace(options=options)
+    if kind == "anees":  # the NEES of the states takes their whole covariance
+        est = est.replace(options=dataclasses.replace(est.options, full_covariance=True))
     scales = {**DEFAULT_SCALES, **(scales or {})}
     if kind == "nees":  # an unobservable quantity has a NaN std (no NEES): left out
         quantities = [q for q in quantities if q not in getattr(est, "unobservable", ())]
@@ -173,19 +183,35 @@ def make_loss(
             # Over the window: the first samples are dominated by the P0 = 1e6 prior.
             nll = -run.result.loglik if dof is None else student_t_nll(run.result, dof)
             return jnp.sum(mask * nll) / jnp.sum(mask)
+        if kind == "anees":
+            err = run.result.x[:, jnp.asarray(est.nees_states)] - est.truth_states(traj)
+            cov = consistency.select_covariance(run.result.P, est.nees_states)
+            return jnp.sum(mask * consistency.nees(err, cov)) / jnp.sum(mask)
         err = (run.estimate - truth_of(traj))[:, idx]
         if kind == "rmse":
             return jnp.sum(mask[:, None] * err**2, axis=0) / jnp.sum(mask)
         nees = jnp.sum((err / run.std[:, idx]) ** 2, axis=-1)
         return jnp.sum(mask * nees) / jnp.sum(mask)
 
-    def loss(model, batch: TuningBatch):
-        per_seed = jax.vmap(one, in_axes=(None, None, 0, 0))(model, batch.traj, batch.z, batch.e)
+    def single(model, traj, z, e):
+        per_seed = jax.vmap(one, in_axes=(None, None, 0, 0))(model, traj, z, e)
         if kind == "nll":
             return jnp.mean(per_seed)
         if kind == "rmse":
             mse = jnp.mean(per_seed, axis=0)  # (k,) mean square error over seeds
             return jnp.mean(mse / scale**2)
+        if kind == "anees":
+            # The log of ANEES / n: a filter twice too confident costs what one twice too
+            # cautious does, so manoeuvres on either side of consistency pull alike.
+            return jnp.log(jnp.mean(per_seed) / len(est.nees_states)) ** 2
         return (jnp.mean(per_seed) / len(quantities) - 1.0) ** 2
+
+    def loss(model, batch: TuningBatch):
+        if batch.maneuvers is None:
+            return single(model, batch.traj, batch.z, batch.e)
+        # One program for every manoeuvre: the trajectories are stacked, not unrolled.
+        per_maneuver = jax.vmap(single, in_axes=(None, 0, 0, 0))(model, batch.traj, batch.z,
+                                                                 batch.e)  # fmt: skip
+        return jnp.mean(per_maneuver)
 
     return loss

@@ -10,8 +10,9 @@ import numpy as np
 from ...estimators import AbstractEstimator
 from ...evaluation.metrics import friction_curve_error
 from ...vehicle.magic_formula import MagicFormulaParams
+from ...vehicle.maneuvers import MANEUVERS
 from ...vehicle.params import BurckhardtParams
-from .batches import TuningBatch, held_out_rmse, tuning_batches
+from .batches import TuningBatch, held_out_rmse, stack_batches, tuning_batches
 from .fitting import FitResult, fit
 from .losses import DEFAULT_SCALES, make_loss, tunable_estimator
 from .presets import (
@@ -54,7 +55,7 @@ def tuning_report(
     estimator: AbstractEstimator, targets: Sequence[str], loss: str, *, trainables,
     result: FitResult, given, start_model, losses: Mapping[str, Mapping[str, float]],
     test: TuningBatch, scales: Mapping[str, float] | None, nll: dict, gradient: str,
-    started: float,
+    started: float, maneuvers: Sequence[str] = ("thesis",),
 ) -> dict:  # fmt: skip
     """The report of a tuning run (the keys and order of `vke tune`'s report.json).
 
@@ -64,25 +65,36 @@ def tuning_report(
         given: the starting design model before any rescaling; start_model: the one the
             fit started from (c1 = 1 for a Burckhardt fit).
         losses: {"train", "test"} -> {"before", "after"} loss values.
-        test: the held-out batch. scales: the rmse scales given (defaults added here).
-        nll: `nll_settings`. started: `time.perf_counter()` at the start of the run.
+        test: the held-out batch (stacked for several manoeuvres). scales: the rmse scales
+        given (defaults added here). nll: `nll_settings`. started: `time.perf_counter()` at
+        the start of the run. maneuvers: the names of the manoeuvres tuned on, in the order
+        of the stacked batches.
 
     Returns:
         {"loss", "filter", "tune", "train", "test", "rmse_test_before", "rmse_test_after",
-        "steps", "scales", "nll", "gradient", "message", "wall_s", "tuned"}, and for a
+        "steps", "scales", "nll", "gradient", "message", "wall_s", "tuned", "maneuvers"}
+        (the held-out RMSE of the first manoeuvre), with several manoeuvres also
+        "rmse_test_by_maneuver" ({name: {"before", "after"}}), and for a
         model with a tire "identifiable" (c2, c3/c1 and the normalised-curve error against
         the plant's tire), after a Burckhardt fit also "start_tire",
         "rmse_test_start_unit_c1" and "rmse_test_true_tire". RMSE in m/s, rad/s, N.
     """
     params = result.params
+    by_maneuver = {
+        name: {"before": held_out_rmse(estimator, given, test.part(i)),
+               "after": held_out_rmse(estimator, params, test.part(i))}
+        for i, name in enumerate(maneuvers)
+    }  # fmt: skip
+    first = by_maneuver[maneuvers[0]]
+    test = test.part(0)
     report = {
         "loss": loss,
         "filter": estimator.name,
         "tune": list(targets),
         "train": dict(losses["train"]),
         "test": dict(losses["test"]),
-        "rmse_test_before": held_out_rmse(estimator, given, test),
-        "rmse_test_after": held_out_rmse(estimator, params, test),
+        "rmse_test_before": first["before"],
+        "rmse_test_after": first["after"],
         "steps": result.steps,
         "scales": {**DEFAULT_SCALES, **(scales or {})} if loss == "rmse" else None,
         "nll": nll if loss == "nll" else None,
@@ -90,7 +102,10 @@ def tuning_report(
         "message": result.message,
         "wall_s": time.perf_counter() - started,
         "tuned": {t.name: np.asarray(t.get(params)) for t in trainables},
+        "maneuvers": list(maneuvers),
     }
+    if len(maneuvers) > 1:
+        report["rmse_test_by_maneuver"] = by_maneuver
     if has_tire(params) and isinstance(params.tire, BurckhardtParams):
         if "burckhardt" in targets:
             report["start_tire"] = {
@@ -132,10 +147,12 @@ def run_tuning(
     tire_keys: Sequence[str] = DEFAULT_TIRE_KEYS,
     plant_tire=None,
     vehicle=None,
+    maneuvers: Sequence[str] = ("thesis",),
 ) -> TuningOutcome:
-    """Tune an estimator's design model on the simulated thesis manoeuvre (`vke tune`).
+    """Tune an estimator's design model on the simulated thesis manoeuvre (`vke tune`), or
+    on several manoeuvres at once.
 
-    Simulates the manoeuvre, draws training (seeds 0..) and held-out (1000..) sensor
+    Simulates the manoeuvre(s), draws training (seeds 0..) and held-out (1000..) sensor
     records, starts from `initial_model` (a Burckhardt fit rescaled to c1 = 1), fits the
     `preset_trainables` of `targets` with Adam on `make_loss(loss, ...)` and reports the
     losses and held-out RMSE before and after.
@@ -157,6 +174,8 @@ def run_tuning(
             true tyre, with `tire` a perturbed start); None: `tire`.
         vehicle: the simulated plant's car (`VehicleParams`; None: the thesis' car); give
             the estimator's design model the same car (`vke tune --vehicle` does).
+        maneuvers: names of `MANEUVERS` to tune on, each with the same seeds and offset; the
+            loss is the mean of theirs (`stack_batches`).
 
     Returns:
         A `TuningOutcome`; with the "tire" target and a Magic Formula plant tyre its report
@@ -168,6 +187,11 @@ def run_tuning(
     """
     if test_seeds < 1:
         raise ValueError("test_seeds must be >= 1: the report always gives held-out figures.")
+    maneuvers = tuple(maneuvers)
+    unknown = [m for m in maneuvers if m not in MANEUVERS]
+    if unknown or not maneuvers or len(set(maneuvers)) < len(maneuvers):
+        raise ValueError(f"maneuvers must be distinct names from {', '.join(MANEUVERS)}, got "
+                         f"{list(maneuvers)}.")  # fmt: skip
     say = log if log is not None else (lambda _text: None)
     est = tunable_estimator(estimator)
     if tire is not None:
@@ -184,10 +208,16 @@ def run_tuning(
         say(f"start tire (c1, c2, c3) = {_tire_text(given.tire)} scaled to c1 = 1: "
             f"{_tire_text(model0.tire)}")  # fmt: skip
     started = time.perf_counter()
-    say(f"simulating; {train_seeds} training and {test_seeds} held-out seeds")
+    say(f"simulating {', '.join(maneuvers)}; {train_seeds} training and {test_seeds} "
+        "held-out seeds")  # fmt: skip
     plant_tire = tire if plant_tire is None else plant_tire
-    _, train, test = tuning_batches(train_seeds, test_seeds, e, rate, duration, tire=plant_tire,
-                                    vehicle=vehicle)  # fmt: skip
+    parts = [tuning_batches(train_seeds, test_seeds, e, rate, duration, tire=plant_tire,
+                            vehicle=vehicle, maneuver=MANEUVERS[m]())
+             for m in maneuvers]  # fmt: skip
+    train, test = parts[0][1], parts[0][2]
+    if len(parts) > 1:
+        train = stack_batches([p[1] for p in parts])
+        test = stack_batches([p[2] for p in parts])
     est = est.at_interval(1.0 / float(rate))  # the sub-steps of the records' rate
     loss_fn = make_loss(loss, est, scales=scales, dof=nll["dof"],
                         wheel_speed_smoothing=nll["wheel_speed_smoothing"])  # fmt: skip
@@ -207,7 +237,8 @@ def run_tuning(
     losses = {k: {"before": before[k], "after": after[k]} for k in ("train", "test")}
     report = tuning_report(est, targets, loss, trainables=trainables, result=result,
                            given=given, start_model=model0, losses=losses, test=test,
-                           scales=scales, nll=nll, gradient=gradient, started=started)  # fmt: skip
+                           scales=scales, nll=nll, gradient=gradient, started=started,
+                           maneuvers=maneuvers)  # fmt: skip
     if "tire" in targets and isinstance(plant_tire, MagicFormulaParams):
         # A recovery run (`--init PKX1=...`) is judged against the plant's tyre.
         report["tire_coefficients"] = {
