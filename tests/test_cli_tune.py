@@ -29,6 +29,7 @@ def test_writes_params_report_and_figure(tuned_dir):
         assert key in report
     assert set(report["train"]) == {"before", "after"} == set(report["test"])
     assert report["steps"] == 3 and report["loss"] == "rmse"
+    assert report["maneuvers"] == ["thesis"] and "rmse_test_by_maneuver" not in report
     assert report["vehicle"]["vehicle"]["m"] == 1301.0  # the --vehicle record
     assert report["scales"]["vy"] == 0.05 and report["scales"]["vx"] == 0.1
     assert report["train"]["after"] < report["train"]["before"]
@@ -74,6 +75,15 @@ def test_bad_scales_are_named(tmp_path, capsys, scales, message):
         main(["tune", "--filter", "ls", "--tune", "q", "--scales", scales, "--out", str(tmp_path)])
     assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("maneuvers", ["thesis,slalom", "thesis,thesis", ","])
+def test_bad_maneuvers_are_named(tmp_path, capsys, maneuvers):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["tune", "--filter", "ls", "--tune", "q", "--maneuvers", maneuvers,
+              "--out", str(tmp_path)])  # fmt: skip
+    assert exit_info.value.code == 2
+    assert "need distinct manoeuvres from thesis, step-steer" in capsys.readouterr().err
 
 
 def test_bad_params_file(tmp_path):

@@ -40,8 +40,9 @@ def add_parser(subparsers) -> None:
         choices=LOSS_KINDS,
         default="rmse",
         help="rmse (against the truth), nll (of the innovations), nees (the "
-        "reported quantities' mean (error / std)^2 against 1) or anees (log of the "
-        "ANEES over the states with a truth against their number); default rmse",
+        "reported quantities' mean (error / std)^2 against 1), anees (log of the "
+        "ANEES over the states with a truth against their number) or consistency (anees "
+        "and the same of the ANIS, each in units of its target's tolerance); default rmse",
     )
     p.add_argument("--maneuvers", type=_maneuvers, default=("thesis",),
                    help="comma-separated manoeuvres to tune on at once, each with the same "
@@ -91,7 +92,7 @@ def add_parser(subparsers) -> None:
 
 
 def _maneuvers(text: str) -> tuple[str, ...]:
-    values = parse_names(text)
+    values = tuple(v.strip() for v in text.split(",") if v.strip())
     bad = [v for v in values if v not in MANEUVERS]
     if bad or not values or len(set(values)) < len(values):
         raise argparse.ArgumentTypeError(

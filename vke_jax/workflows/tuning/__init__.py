@@ -29,6 +29,12 @@ the parameters are the estimator's design model, the loss runs
   confident like one twice too cautious, so that on several manoeuvres at once (stacked
   batches, `stack_batches`; the loss is the mean over them) those on either side of
   consistency pull alike.
+- "consistency": the ANEES and the ANIS (the innovations' NEES over the m measured
+  signals) together, each log-ratio in units of its target's tolerance:
+  (log(ANEES / n) / log 2)^2 + (log(ANIS / m) / 0.039)^2, the ANEES within a factor 2, the
+  ANIS within the 95% band of 1,000 runs (`ANEES_LOG_TOLERANCE`, `ANIS_LOG_TOLERANCE`).
+  The state NEES alone does not see the innovations, which a walk set for a manoeuvre's
+  jumps makes too wide wherever nothing jumps.
 
 Gradients flow through the `lax.scan` of the filter, whose step is `jax.checkpoint`ed
 (`FilterOptions(checkpoint=True)`, the default), so the reverse pass stores one carry per
@@ -52,6 +58,8 @@ from .batches import (
 )
 from .fitting import FitResult, fit, fit_in_background, value_and_grad_of
 from .losses import (
+    ANEES_LOG_TOLERANCE,
+    ANIS_LOG_TOLERANCE,
     DEFAULT_SCALES,
     LOSS_KINDS,
     ROBUST_ND_NLL,
@@ -81,6 +89,8 @@ from .transforms import (
 )
 
 __all__ = [
+    "ANEES_LOG_TOLERANCE",
+    "ANIS_LOG_TOLERANCE",
     "DEFAULT_SCALES",
     "INIT_KEYS",
     "LOSS_KINDS",

@@ -89,14 +89,20 @@ def student_t_nll(result, dof: float) -> Float[Array, " T"]:
     return 0.5 * logdet + 0.5 * (dof + m) * jnp.log1p(result.nis / dof) - norm
 
 
-LOSS_KINDS = ("rmse", "nll", "nees", "anees")
+LOSS_KINDS = ("rmse", "nll", "nees", "anees", "consistency")
+# The tolerances of the "consistency" loss's two terms, in log units: the ANEES target is a
+# factor 2 either side of the state count, the ANIS one its 95% band over 1,000 runs of 5
+# signals, 1.96 sqrt(2 / (5 * 1000)) = 3.9% either side of 5.
+ANEES_LOG_TOLERANCE = float(np.log(2.0))
+ANIS_LOG_TOLERANCE = 0.039
 
 
 def _check_loss_arguments(kind, est, quantities, dof, wheel_speed_smoothing) -> None:
     if kind not in LOSS_KINDS:
         raise ValueError(f"loss must be one of {', '.join(LOSS_KINDS)}, got {kind!r}.")
-    if kind == "anees" and not est.nees_states:
-        raise ValueError(f"the anees loss needs states with a truth; {est.name} has none.")
+    if kind in ("anees", "consistency") and not (est.nees_states and est.nis_dof):
+        raise ValueError(f"the {kind} loss needs states with a truth and measurements; "
+                         f"{est.name} lacks them.")  # fmt: skip
     if dof is not None and (kind != "nll" or not np.isfinite(dof) or dof <= 0):
         raise ValueError(f"dof is for the 'nll' loss and must be finite and > 0, got {dof!r}.")
     if wheel_speed_smoothing != 1:
@@ -128,7 +134,7 @@ def make_loss(
     batches (`stack_batches`, M manoeuvres) it is the mean of the M manoeuvres' losses.
 
     Args:
-        kind: "rmse", "nll", "nees" or "anees" (see the package docstring).
+        kind: one of `LOSS_KINDS` (see the package docstring).
         estimator: a registered name ("ls", "nd", ...) or an estimator with a design model.
         quantities: which of [vx, vy, r, Fxf, Fyf, Fxr, Fyr] the rmse/nees losses use.
         scales: RMSE scale per quantity (defaults `DEFAULT_SCALES`), in its SI unit.
@@ -147,7 +153,7 @@ def make_loss(
 
     Returns:
         loss(model, batch) -> () scalar: "rmse" dimensionless, "nll" nats per sample,
-        "nees" and "anees" dimensionless.
+        "nees", "anees" and "consistency" dimensionless.
 
     Raises:
         ValueError: an unknown loss, estimator or quantity, an estimator without a design
@@ -157,7 +163,7 @@ def make_loss(
     _check_loss_arguments(kind, est, quantities, dof, wheel_speed_smoothing)
     if options is not None:
         est = est.replace(options=options)
-    if kind == "anees":  # the NEES of the states takes their whole covariance
+    if kind in ("anees", "consistency"):  # the states' NEES takes their whole covariance
         est = est.replace(options=dataclasses.replace(est.options, full_covariance=True))
     scales = {**DEFAULT_SCALES, **(scales or {})}
     if kind == "nees":  # an unobservable quantity has a NaN std (no NEES): left out
@@ -183,10 +189,11 @@ def make_loss(
             # Over the window: the first samples are dominated by the P0 = 1e6 prior.
             nll = -run.result.loglik if dof is None else student_t_nll(run.result, dof)
             return jnp.sum(mask * nll) / jnp.sum(mask)
-        if kind == "anees":
+        if kind in ("anees", "consistency"):
             err = run.result.x[:, jnp.asarray(est.nees_states)] - est.truth_states(traj)
             cov = consistency.select_covariance(run.result.P, est.nees_states)
-            return jnp.sum(mask * consistency.nees(err, cov)) / jnp.sum(mask)
+            nees = jnp.sum(mask * consistency.nees(err, cov)) / jnp.sum(mask)
+            return jnp.stack([nees, jnp.sum(mask * run.result.nis) / jnp.sum(mask)])
         err = (run.estimate - truth_of(traj))[:, idx]
         if kind == "rmse":
             return jnp.sum(mask[:, None] * err**2, axis=0) / jnp.sum(mask)
@@ -200,10 +207,15 @@ def make_loss(
         if kind == "rmse":
             mse = jnp.mean(per_seed, axis=0)  # (k,) mean square error over seeds
             return jnp.mean(mse / scale**2)
-        if kind == "anees":
+        if kind in ("anees", "consistency"):
             # The log of ANEES / n: a filter twice too confident costs what one twice too
             # cautious does, so manoeuvres on either side of consistency pull alike.
-            return jnp.log(jnp.mean(per_seed) / len(est.nees_states)) ** 2
+            anees, anis = jnp.mean(per_seed, axis=0)
+            state = jnp.log(anees / len(est.nees_states))
+            if kind == "anees":
+                return state**2
+            innovation = jnp.log(anis / est.nis_dof)
+            return (state / ANEES_LOG_TOLERANCE) ** 2 + (innovation / ANIS_LOG_TOLERANCE) ** 2
         return (jnp.mean(per_seed) / len(quantities) - 1.0) ** 2
 
     def loss(model, batch: TuningBatch):
