@@ -382,39 +382,49 @@ def test_loss_of_an_estimator_object_and_shared_held_out_program(short_traj):
     assert first != second
 
 
-def test_anees_loss_on_several_manoeuvres_is_the_mean_of_their_log_ratios(short_traj):
+def test_anees_and_consistency_losses_on_several_manoeuvres(short_traj):
     """The anees loss of one manoeuvre is log(ANEES / n)^2 with the ANEES of `vke
-    montecarlo` (full covariance, the states with a truth, over the window); on stacked
-    batches it is the mean over the manoeuvres."""
+    montecarlo` (full covariance, the states with a truth, over the window); "consistency"
+    adds the ANIS's log-ratio, each in units of its tolerance; on stacked batches either is
+    the mean over the manoeuvres."""
     from vke_jax.evaluation import consistency
-    from vke_jax.workflows.tuning import stack_batches
+    from vke_jax.workflows.tuning import (
+        ANEES_LOG_TOLERANCE,
+        ANIS_LOG_TOLERANCE,
+        stack_batches,
+    )
 
     steer = vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.StepSteer(), rate=200.0,
                         duration=0.4)  # fmt: skip
     single = [_batch(short_traj, [0, 1]), _batch(steer, [0, 1])]
     model = vk.LinearStochasticModel()
     window = (0.1, 0.4)
-    loss = jax.jit(make_loss("anees", "ls", window=window))
+    anees_loss = jax.jit(make_loss("anees", "ls", window=window))
+    consistency_loss = jax.jit(make_loss("consistency", "ls", window=window))
     ls = vk.get_estimator("ls")
     full = ls.replace(options=dataclasses.replace(ls.options, full_covariance=True))
     index = full.nees_states
 
     @jax.jit
-    def nees_of(traj, z, e):
+    def nees_nis(traj, z, e):
         res = full.run_record(traj, z, e).result
         err = res.x[:, np.asarray(index)] - full.truth_states(traj)
-        return consistency.nees(err, consistency.select_covariance(res.P, index))
+        return consistency.nees(err, consistency.select_covariance(res.P, index)), res.nis
 
     by_hand = []
     for batch in single:
         mask = np.asarray(window_mask(batch.traj.ts, window))
-        nees = [np.asarray(nees_of(batch.traj, z, e))[mask].mean()
-                for z, e in zip(batch.z, batch.e, strict=True)]  # fmt: skip
-        by_hand.append(np.log(np.mean(nees) / len(index)) ** 2)
-        assert np.isclose(float(loss(model, batch)), by_hand[-1], rtol=1e-9)
+        runs = [nees_nis(batch.traj, z, e) for z, e in zip(batch.z, batch.e, strict=True)]
+        state = np.log(np.mean([np.asarray(n)[mask].mean() for n, _ in runs]) / len(index))
+        signals = np.log(np.mean([np.asarray(m)[mask].mean() for _, m in runs]) / 5)
+        both = (state / ANEES_LOG_TOLERANCE) ** 2 + (signals / ANIS_LOG_TOLERANCE) ** 2
+        by_hand.append((state**2, both))
+        assert np.isclose(float(anees_loss(model, batch)), state**2, rtol=1e-9)
     stacked = stack_batches(single)
     assert stacked.maneuvers == 2 and stacked.part(1).z.shape == single[1].z.shape
-    assert np.isclose(float(loss(model, stacked)), np.mean(by_hand), rtol=1e-9)
+    expected = np.mean(by_hand, axis=0)
+    assert np.isclose(float(anees_loss(model, stacked)), expected[0], rtol=1e-9)
+    assert np.isclose(float(consistency_loss(model, stacked)), expected[1], rtol=1e-9)
     with pytest.raises(ValueError, match="differ in shape"):
         stack_batches([single[0], _batch(steer, [0, 1, 2])])
     with pytest.raises(ValueError, match="single"):

@@ -331,7 +331,9 @@ def test_nd_torque_jump_test_widens_the_wheel_speed_and_its_torque(traj):
 
     sigma = float(np.sqrt(model.R[0, 0]))  # the front wheel speed's noise [rad/s]
     others = np.array([i not in (7, 10) for i in range(12)])
-    for offset, jumps in ((1.0 * sigma, False), (8.0 * sigma, True)):
+    # The accelerometers, which see no change, take part of the wheel speed's innovation
+    # along its sensitivity: t is ~0.17 (offset / sigma)^2 here.
+    for offset, jumps in ((1.0 * sigma, False), (16.0 * sigma, True)):
         z = jnp.asarray(h).at[0].add(offset)  # the front wheel faster than predicted
         extra = np.asarray(terms(P, z)[2])
         assert np.all(extra[others] == 0) and np.all(extra[:, others] == 0)

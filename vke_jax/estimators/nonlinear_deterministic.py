@@ -99,7 +99,7 @@ def default_nd_model(**kwargs) -> NDWheelStateModel:
     Example:
         >>> model = default_nd_model(q_lambda=0.1)
         >>> float(model.Q[9, 9]), float(model.Q[10, 10])
-        (0.1, 35000.0)
+        (0.1, 20000.0)
     """
     kwargs.setdefault("Q", tuple(DEFAULT_ND_Q[n] for n in WHEEL_STATE_NAMES))
     kwargs.setdefault("lambda_gate", DEFAULT_ND_LAMBDA_GATE)
