@@ -39,16 +39,18 @@ DEFAULT_ND_Q_LAMBDA = 0.01
 # Process-noise spectral density of the default ND filter ("nd", `NDWheelStateModel`), per
 # state [SI units squared per second]: a little white noise on vx, vy and r (the body
 # equations' model error), a trace on the suspension states (their variance would otherwise
-# decay to a denormal: the damped suspension forgets its start), none on the wheel speeds
+# decay to a denormal: the damped suspension forgets its start), a trace on the wheel speeds
 # (they follow the tire forces and the wheel torques), lambda's random walk, and the wheel
-# torques' random walk (the brake and drive torques the ND filter does not know: a brake
-# applied or released is followed by the walk alone). Set by `vke tune --filter nd --tune q
-# --loss nees --train-seeds 4 --test-seeds 2 --steps 15` from a grid point over the thesis
-# manoeuvre, the step steer, the sine with dwell and the friction step, rounded to two
-# digits (docs/model.md, "Honest uncertainty", gives the provenance).
-DEFAULT_ND_Q = {"vx": 3e-7, "vy": 2e-6, "r": 1e-7, "z_s": 3.2e-10, "z_s_dot": 3.1e-9,
-                "theta": 3.1e-10, "theta_dot": 3.0e-9, "omega_f": 1e-8, "omega_r": 1e-8,
-                "lam": 2e-6, "tau_f": 2e4, "tau_r": 2e4}  # fmt: skip
+# torques' random walk (the brake and drive torques the ND filter does not know; a brake
+# applied or released is the torque jump test's). Every entry but the torques' is the
+# output of `vke tune --filter nd --tune q --loss consistency --maneuvers
+# thesis,step-steer,sine-dwell,friction-step --train-seeds 4 --test-seeds 2 --steps 15`
+# from a grid point, rounded to two digits; the tuner raised the torques' walk to 3-4.5e4,
+# which left the step steer's ANIS inside its bounds on 89.9% of 1,000 runs' samples (the
+# target is 90%), and 2e4 (the grid's) gives 91.5% (docs/model.md, "Honest uncertainty").
+DEFAULT_ND_Q = {"vx": 7.8e-8, "vy": 2.1e-6, "r": 3.2e-8, "z_s": 7.3e-11, "z_s_dot": 7.0e-10,
+                "theta": 8.7e-11, "theta_dot": 7.8e-10, "omega_f": 4.3e-9, "omega_r": 4.6e-9,
+                "lam": 4.5e-7, "tau_f": 2e4, "tau_r": 2e4}  # fmt: skip
 # k of lambda's gain factor in the default ND filter (`NDWheelStateModel.gain_scale`):
 # lambda takes half its optimal gain where its sensitivity is 3 of its standard deviations.
 # Without it the coasting after the thesis manoeuvre's release pulls lambda down by the
@@ -64,6 +66,10 @@ DEFAULT_ND_LAMBDA_GATE = 3.0
 # uncertainty"). 25 and 50 gave the same numbers on the four manoeuvres; 16 fired falsely
 # and tripled the thesis manoeuvre's lambda error.
 DEFAULT_ND_JUMP_THRESHOLD = 25.0
+# c of the same test on each wheel speed, for a step of its wheel torque
+# (`NDWheelStateModel.torque_jump`): the thesis manoeuvre's brake release crosses it within a
+# few samples, and the torques' walk can stay small where they hold still. 9 and 12 fired
+# while no torque stepped.
 DEFAULT_ND_TORQUE_JUMP_THRESHOLD = 16.0
 # Lambda's random walk while the tires coast [1/s] and the sensitivity below which they count
 # as coasting [m/s^2 per unit lambda] (`NDWheelStateModel.q_lambda_coasting`): nothing measures

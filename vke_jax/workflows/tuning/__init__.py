@@ -31,8 +31,9 @@ the parameters are the estimator's design model, the loss runs
   consistency pull alike.
 - "consistency": the ANEES and the ANIS (the innovations' NEES over the m measured
   signals) together, each log-ratio in units of its target's tolerance:
-  (log(ANEES / n) / log 2)^2 + (log(ANIS / m) / 0.039)^2, the ANEES within a factor 2, the
-  ANIS within the 95% band of 1,000 runs (`ANEES_LOG_TOLERANCE`, `ANIS_LOG_TOLERANCE`).
+  (log(ANEES / n) / log 2)^2 + (log(ANIS / m) / 0.013)^2, the ANEES within a factor 2, the
+  ANIS near enough that >= 90% of 1,000 runs' samples are inside its 95% band
+  (`ANEES_LOG_TOLERANCE`, `ANIS_LOG_TOLERANCE`).
   The state NEES alone does not see the innovations, which a walk set for a manoeuvre's
   jumps makes too wide wherever nothing jumps.
 

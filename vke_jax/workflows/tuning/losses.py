@@ -91,10 +91,13 @@ def student_t_nll(result, dof: float) -> Float[Array, " T"]:
 
 LOSS_KINDS = ("rmse", "nll", "nees", "anees", "consistency")
 # The tolerances of the "consistency" loss's two terms, in log units: the ANEES target is a
-# factor 2 either side of the state count, the ANIS one its 95% band over 1,000 runs of 5
-# signals, 1.96 sqrt(2 / (5 * 1000)) = 3.9% either side of 5.
+# factor 2 either side of the state count; the ANIS target is its 95% band over 1,000 runs
+# of 5 signals (1.96 sqrt(2 / (5 * 1000)) = 3.9% either side of 5) on >= 90% of the
+# samples, and a sample's ANIS spreads 2% about its mean, so the mean may miss 5 by 1.3%
+# at most: (3.9% - 1.29 * 2%). With the band's 3.9% instead the tuner traded the step
+# steer's ANIS (87.8% of its samples inside) for the thesis manoeuvre's ANEES.
 ANEES_LOG_TOLERANCE = float(np.log(2.0))
-ANIS_LOG_TOLERANCE = 0.039
+ANIS_LOG_TOLERANCE = 0.013
 
 
 def _check_loss_arguments(kind, est, quantities, dof, wheel_speed_smoothing) -> None:
