@@ -72,7 +72,7 @@ def test_a_correct_log_gives_no_warning(correct):
         ("g", ND, r"ax and ay look \d+\.\dx too small .*given in g\? Multiply them by 9\.81"),
         ("m/s", ND, r"wheel speeds look .*given in m/s\? Divide omega_f, omega_r by the wheel"),
         ("zero wheel speeds", ND, r"omega_f and omega_r are 0 in 29 row\(s\) \(rows 1 to 29\)"),
-        ("squeezed", ND, r"span 0\.001 s .*the times look squeezed"),
+        ("squeezed", "ls", r"span 0\.001 s .*the times look squeezed"),
         ("negated Tb", "ls", r"Tb is negative in \d+ of the \d+ braking rows.*Negate Tb"),
     ],
 )
@@ -91,6 +91,17 @@ def test_wrong_units_and_signs_are_flagged(record, name, estimator, cause):
     # row is marked.
     assert len(fit.causes) == 1
     assert re.search(cause, fit.causes[0]), fit.causes
+    np.testing.assert_array_equal(est.column("fit_ok"), 0.0)
+
+
+def test_a_squeezed_time_base_is_named_from_the_data_where_the_nd_jump_tests_absorb_it(record):
+    # Each squeezed interval (5 us for 10 ms of driving) makes the wheel speeds run away
+    # from the prediction; the default ND filter's torque jump test widens the prediction
+    # by what each sample shows, so its innovations stay within their bounds. The time base
+    # check names the cause, and every row is marked.
+    est = estimate(_case(record, "squeezed"), estimator=ND)
+    assert not est.fit.ok and est.fit.misfit_rows == 0, est.fit
+    assert len(est.fit.causes) == 1 and "the times look squeezed" in est.fit.causes[0]
     np.testing.assert_array_equal(est.column("fit_ok"), 0.0)
 
 

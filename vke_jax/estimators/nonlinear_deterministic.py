@@ -136,8 +136,9 @@ def thesis_nd_model(**kwargs) -> NonlinearDeterministicModel:
 DESCRIPTION = (
     "12-state ND EKF with the wheel speeds as states measured with their noise, spun by the "
     "tire forces and the unknown wheel torques (random walks), a process noise tuned for "
-    "consistency, lambda's gain scaled down while the tires coast, a jump test that widens "
-    "lambda's prediction at a friction change and its walk while the tires coast; thesis x0 and "
+    "consistency, lambda's gain scaled down while the tires coast, jump tests that widen "
+    "lambda's prediction at a friction change and a wheel torque's at a brake applied or "
+    "released, lambda's walk while the tires coast; thesis x0 and "
     "P0 = 1e6 I (the suspension states: 1e-3, a "
     "car driving normally) with the robust start: split first updates, the suspension "
     "states' and lambda's physical bounds applied by PDF truncation; "
