@@ -59,6 +59,29 @@ def select_covariance(P: Float[Array, "T n n"], index) -> Float[Array, "T k k"]:
     return P[:, idx[:, None], idx[None, :]]
 
 
+def nees_nis_series(est, run, traj) -> tuple[Float[Array, " T"], Float[Array, " T"]]:
+    """(NEES, NIS) per sample of one run of an estimator: the NEES over its states with a
+    truth (`est.nees_states`, with their covariance block), NaN for an estimator without a
+    covariance; the NIS NaN for one without measurements.
+
+    Args:
+        est: the estimator. run: its `EstimatorRun` on `traj` (T samples). traj: the true
+            `Trajectory`.
+    """
+    nan = jnp.full(traj.ts.shape, jnp.nan)
+    if not est.nees_states:
+        return nan, nan
+    res = run.result
+    index = est.nees_states
+    truth = est.truth_states(traj)
+    if index == tuple(range(res.x.shape[-1])):  # every state has a truth: no selection
+        err, cov = res.x - truth, res.P
+    else:
+        err = res.x[:, jnp.asarray(index)] - truth
+        cov = select_covariance(res.P, index)
+    return nees(err, cov), (res.nis if est.nis_dof else nan)
+
+
 def chi2_bounds(runs: int, dof: int, probability: float = 0.95) -> tuple[float, float]:
     """Two-sided bounds of an N-run average of chi-square(dof) variables.
 

@@ -117,22 +117,6 @@ def _as_float(leaf):
     return np.asarray(a, float) if np.issubdtype(a.dtype, np.floating) else leaf
 
 
-def _consistency_series(est, run, traj) -> tuple[jax.Array, jax.Array]:
-    """(NEES, NIS) per sample of one run; NaN for an estimator without a covariance."""
-    nan = jnp.full(traj.ts.shape, jnp.nan)
-    if not est.nees_states:
-        return nan, nan
-    res = run.result
-    index = est.nees_states
-    truth = est.truth_states(traj)
-    if index == tuple(range(res.x.shape[-1])):  # every state has a truth: no selection
-        err, cov = res.x - truth, res.P
-    else:
-        err = res.x[:, jnp.asarray(index)] - truth
-        cov = consistency.select_covariance(res.P, index)
-    return consistency.nees(err, cov), (res.nis if est.nis_dof else nan)
-
-
 def _run_one(config: ProgramConfig, estimators, traj, e, seed):
     """All metrics of one run (one trajectory, one offset, one noise seed)."""
     ts = traj.ts
@@ -145,7 +129,7 @@ def _run_one(config: ProgramConfig, estimators, traj, e, seed):
     metrics, series = {}, {}
     for est in estimators:
         run = est.run_record(traj, z, e)
-        nees_t, nis_t = _consistency_series(est, run, traj)
+        nees_t, nis_t = consistency.nees_nis_series(est, run, traj)
         err = run.estimate - truth
         reported = jnp.asarray([q in est.reported for q in ESTIMATE_NAMES])
         finite = jnp.all(jnp.where(reported[None, :], jnp.isfinite(run.estimate), True))

@@ -193,10 +193,8 @@ def make_loss(
             nll = -run.result.loglik if dof is None else student_t_nll(run.result, dof)
             return jnp.sum(mask * nll) / jnp.sum(mask)
         if kind in ("anees", "consistency"):
-            err = run.result.x[:, jnp.asarray(est.nees_states)] - est.truth_states(traj)
-            cov = consistency.select_covariance(run.result.P, est.nees_states)
-            nees = jnp.sum(mask * consistency.nees(err, cov)) / jnp.sum(mask)
-            return jnp.stack([nees, jnp.sum(mask * run.result.nis) / jnp.sum(mask)])
+            nees, nis = consistency.nees_nis_series(est, run, traj)
+            return jnp.stack([jnp.sum(mask * nees), jnp.sum(mask * nis)]) / jnp.sum(mask)
         err = (run.estimate - truth_of(traj))[:, idx]
         if kind == "rmse":
             return jnp.sum(mask[:, None] * err**2, axis=0) / jnp.sum(mask)
