@@ -18,7 +18,7 @@ def tuned_dir(tmp_path_factory):
     code = main(["tune", "--filter", "ls", "--tune", "q,r", "--loss", "rmse", "--rate", "100",
                  "--train-seeds", "2", "--test-seeds", "2", "--steps", "3", "--lr", "0.2",
                  "--scales", "vy=0.05", "--out", str(out), "--no-progress",
-                 "--vehicle", str(car)])  # fmt: skip
+                 "--vehicle", str(car), "--hold", "q_Fyr_dd"])  # fmt: skip
     assert code == 0
     return out
 
@@ -38,6 +38,10 @@ def test_writes_params_report_and_figure(tuned_dir):
     kind, model = load_filter_params(str(tuned_dir / "params.json"))
     assert kind == "ls"
     assert np.allclose(np.asarray(model.Q), np.asarray(report["tuned"]["Q"]))
+    # --hold: Fyr_dd's walk (state 16) kept at the default 0.1 (to the log-transform's
+    # rounding), the other entries moved.
+    assert report["held"] == ["q_Fyr_dd"] and abs(float(model.Q[16, 16]) - 0.1) < 1e-15
+    assert np.all(np.diagonal(np.asarray(model.Q))[:16] != 0.1)
 
 
 @pytest.mark.slow
@@ -215,6 +219,12 @@ def test_filter_choices_come_from_the_registry(tmp_path, capsys):
      (["--filter", "ls", "--init", "q_lambda=1e-3"], "--init q_lambda applies to a filter "
       "with a state lam"),
      (["--filter", "ls", "--tune", "lambda-noise"], "needs the ND filter"),
+     (["--filter", "ls", "--hold", "q_tau_f"], "--hold q_tau_f: ls's design model has no "
+      "such entry"),
+     (["--filter", "ls", "--hold", "r_ax"], "--hold r_ax holds an entry of R, which is not "
+      "tuned: add r to --tune"),
+     (["--filter", "ls", "--init", "q_lam=1e-3"], "--init q_lam: ls's design model has no "
+      "such entry"),
      (["--filter", "ls", "--loss", "nll", "--smooth-wheel-speeds", "0.03"],
       "the LS filter measures them")],
 )  # fmt: skip

@@ -285,6 +285,48 @@ def test_frozen_trainables_stay_and_share_the_compiled_gradient():
         fit(params, trainables, loss, None, frozen=("a", "b"), progress=False)
 
 
+def test_held_entries_stay_exactly_while_the_rest_is_tuned():
+    params = {"Q": jnp.diag(jnp.array([4.0, 4.0, 4.0]))}
+    trainables = (Trainable("Q", lambda p: p["Q"], "diag_exp"),)
+
+    def loss(p, batch):
+        return jnp.sum((jnp.diagonal(p["Q"]) - 1.0) ** 2)
+
+    mask = np.array([False, True, False])
+    result = fit(params, trainables, loss, None, learning_rate=0.1, steps=20, held={"Q": mask},
+                 progress=False)  # fmt: skip
+    diagonal = np.diagonal(np.asarray(result.params["Q"]))
+    # Held to the log-transform's rounding.
+    assert abs(diagonal[1] - 4.0) < 1e-14 and np.all(diagonal[[0, 2]] < 3.0)
+    np.testing.assert_allclose(result.history["Q"][:, 1, 1], 4.0, rtol=1e-15)
+    with pytest.raises(ValueError, match="held entries of 'R', which is not a trainable"):
+        fit(params, trainables, loss, None, held={"R": mask}, progress=False)
+    with pytest.raises(ValueError, match=r"held mask of 'Q' has shape \(2,\)"):
+        fit(params, trainables, loss, None, held={"Q": mask[:2]}, progress=False)
+
+
+def test_entry_keys_start_and_hold_single_entries():
+    from vke_jax.workflows.tuning import held_entries, initial_model
+
+    model = initial_model("nd", ("q",), {"q": 1e-6, "q_vx": 3e-7, "q_tau_f": 2e4,
+                                        "r_ax": 0.5})  # fmt: skip
+    diagonal = np.diagonal(np.asarray(model.Q))
+    assert diagonal[0] == 3e-7 and diagonal[10] == 2e4 and diagonal[1] == 1e-6
+    assert float(model.R[3, 3]) == 0.5
+    masks = held_entries("ls", ("q", "r"), ("q_Fxf_dd", "r_ax"))
+    assert masks["Q"].nonzero()[0].tolist() == [7] and masks["R"].nonzero()[0].tolist() == [3]
+    with pytest.raises(ValueError, match="--init q_tau_f: ls's design model has no such "
+                       "entry; a q_<state> key is one of q_vx, q_vy"):  # fmt: skip
+        initial_model("ls", ("q",), {"q_tau_f": 1.0})
+    with pytest.raises(ValueError, match="--hold r_ax holds an entry of R, which is not tuned"):
+        held_entries("nd", ("q",), ("r_ax",))
+    with pytest.raises(ValueError, match="--hold holds every diagonal entry of R"):
+        held_entries("nd", ("r",), tuple(f"r_{n}" for n in ("omega_f", "omega_r", "r", "ax",
+                                                            "ay")))  # fmt: skip
+    with pytest.raises(ValueError, match="--hold tau_f: name a diagonal entry as q_<state>"):
+        held_entries("nd", ("q",), ("tau_f",))
+
+
 def test_friction_curve_error_sees_only_the_shape():
     true = vk.BurckhardtParams()
     same_shape = vk.BurckhardtParams(c1=0.8, c2=26.0, c3=0.2)  # c1 and c3 scaled alike

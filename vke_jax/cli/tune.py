@@ -11,7 +11,7 @@ from ..io import ensure_writable_dir, save_filter_params, staged_dir, write_json
 from ..vehicle.magic_formula import coefficient_names
 from ..vehicle.maneuvers import MANEUVERS
 from ..workflows.tuning import INIT_KEYS, LOSS_KINDS, TUNE_TARGETS, run_tuning
-from ..workflows.tuning.presets import DEFAULT_TIRE_KEYS
+from ..workflows.tuning.presets import DEFAULT_TIRE_KEYS, is_entry_key
 from ._args import parse_names
 from ._log_files import add_vehicle_argument, vehicle_options
 from ._tire import load_tire
@@ -51,7 +51,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--init", type=_init, default={},
                    help="starting values, e.g. c1=0.8,c2=20,c3=0.3 or q_lambda=1e-4; with "
                    "--tire, .tir coefficients start the filter's tyre (e.g. PKY1=-12.3) while "
-                   "the plant keeps the file's: a recovery run")  # fmt: skip
+                   "the plant keeps the file's: a recovery run; q_<state> or r_<measurement> "
+                   "sets one diagonal entry of Q or R, e.g. q_vx=3e-7")  # fmt: skip
+    p.add_argument("--hold", type=parse_names, default=(), metavar="KEYS",
+                   help="diagonal entries of Q or R held at their start (the default or "
+                   "--init) while --tune q or r tunes the rest, e.g. q_tau_f,q_tau_r (keys "
+                   "q_<state>, r_<measurement>)")  # fmt: skip
     p.add_argument("--scales", type=_scales, default={},
                    help="rmse loss: the error per quantity that counts as one unit, in its SI "
                    "unit, e.g. vx=0.02,vy=0.02 (defaults: 0.1 m/s, 0.01 rad/s, 100 N); a "
@@ -158,12 +163,14 @@ def _init(text: str) -> dict[str, float]:
     tir_keys = coefficient_names()
     for item in (v for v in text.split(",") if v.strip()):
         key = item.partition("=")[0].strip()
-        if key not in INIT_KEYS and key not in tir_keys:
+        if key not in INIT_KEYS and key not in tir_keys and not is_entry_key(key):
             raise argparse.ArgumentTypeError(
-                f"unknown --init key {key!r}; use {', '.join(INIT_KEYS)} or, with --tire, a "
-                ".tir coefficient such as PKX1"
+                f"unknown --init key {key!r}; use {', '.join(INIT_KEYS)}, q_<state>, "
+                "r_<measurement> or, with --tire, a .tir coefficient such as PKX1"
             )
-    return _key_values(text, "--init", (*INIT_KEYS, *tir_keys))
+    # The entry keys are checked against the filter's model later (`initial_model`).
+    entries = [k.partition("=")[0].strip() for k in text.split(",") if "=" in k]
+    return _key_values(text, "--init", (*INIT_KEYS, *tir_keys, *filter(is_entry_key, entries)))
 
 
 def _scales(text: str) -> dict[str, float]:
@@ -225,6 +232,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress, log=print, tire=tire,
         tire_keys=args.tire_coefficients, vehicle=vehicle,
         plant_tire=None if tire is not None else vehicle_tire, maneuvers=args.maneuvers,
+        hold=args.hold,
     )  # fmt: skip
     result, report = outcome.result, outcome.report
     if vehicle_record is not None:  # --vehicle: the car the plant and the filter ran with

@@ -73,7 +73,9 @@ from .losses import (
 from .presets import (
     INIT_KEYS,
     TUNE_TARGETS,
+    entry_keys,
     has_tire,
+    held_entries,
     initial_model,
     lambda_index,
     nll_settings,
@@ -110,6 +112,8 @@ __all__ = [
     "has_tire",
     "held_out_rmse",
     "held_out_runs",
+    "entry_keys",
+    "held_entries",
     "initial_model",
     "initial_unconstrained",
     "lambda_index",

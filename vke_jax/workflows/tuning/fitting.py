@@ -3,11 +3,12 @@ stopping, frozen leaves) and `fit_in_background`."""
 
 import concurrent.futures
 import inspect
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import equinox as eqx
 import jax
 import jax.flatten_util
+import jax.numpy as jnp
 import numpy as np
 import optax
 
@@ -95,9 +96,35 @@ def _check_fit_arguments(trainables, batch, learning_rate, steps, frozen, gradie
         raise ValueError(f"gradient must be 'reverse' or 'forward', got {gradient!r}.")
 
 
-def _optimizer(optimizer, learning_rate, frozen, names) -> optax.GradientTransformation:
+def _held_masks(held, theta) -> dict[str, np.ndarray]:
+    masks = {}
+    for name, mask in (held or {}).items():
+        if name not in theta:
+            raise ValueError(f"held entries of {name!r}, which is not a trainable; these are: "
+                             f"{list(theta)}.")  # fmt: skip
+        mask = np.asarray(mask, bool)
+        if mask.shape != np.shape(theta[name]):
+            raise ValueError(f"the held mask of {name!r} has shape {mask.shape}, its "
+                             f"unconstrained value {np.shape(theta[name])}.")  # fmt: skip
+        masks[name] = mask
+    return masks
+
+
+def _hold(masks: Mapping[str, np.ndarray]) -> optax.GradientTransformation:
+    # The held entries' gradients zeroed before the optimiser: Adam's moments of them stay
+    # 0, and so do their updates (exactly).
+    def zero_held(updates, params=None):
+        del params
+        return {k: jnp.where(masks[k], 0.0, u) if k in masks else u for k, u in updates.items()}
+
+    return optax.stateless(zero_held)
+
+
+def _optimizer(optimizer, learning_rate, frozen, names, masks) -> optax.GradientTransformation:
     # Frozen trainables get zero updates: the gradient program stays the one of all leaves.
     optimizer = optax.adam(learning_rate) if optimizer is None else optimizer
+    if masks:
+        optimizer = optax.chain(_hold(masks), optimizer)
     if not frozen:
         return optimizer
     labels = {n: "frozen" if n in frozen else "tuned" for n in names}
@@ -122,6 +149,7 @@ def fit(
     patience: int | None = None,
     min_delta: float = 0.0,
     frozen: Sequence[str] = (),
+    held: Mapping[str, np.ndarray] | None = None,
     gradient: str = "reverse",
     progress: bool = True,
 ) -> FitResult:
@@ -138,6 +166,9 @@ def fit(
         patience: stop when the loss has not improved by `min_delta` for this many steps.
         frozen: names of trainables held at their start (their updates are zeroed): e.g.
             fits of different leaves with one trainables list share one compiled program.
+        held: {trainable name: bool mask of its unconstrained value's shape}: the entries
+            where the mask is True stay at their start while the others are tuned (e.g. the
+            torques' entries of a "diag_exp" Q: `held_entries`).
         gradient: "reverse" (one backward pass through the checkpointed scan, for many
             trainable scalars) or "forward" (one forward-mode pass per trainable scalar,
             frozen ones included). For a few scalars, e.g. c2, c3 and q_lambda of the ND
@@ -155,10 +186,10 @@ def fit(
     """
     _check_fit_arguments(trainables, batch, learning_rate, steps, frozen, gradient)
     names = [t.name for t in trainables]
-    optimizer = _optimizer(optimizer, learning_rate, frozen, names)
     trainables = tuple(trainables)
     params = float_leaves_as_arrays(params)
     theta = initial_unconstrained(params, trainables)
+    optimizer = _optimizer(optimizer, learning_rate, frozen, names, _held_masks(held, theta))
 
     def value_and_grad(theta, params, batch):
         return _value_and_grad(theta, params, batch, loss, trainables, gradient)

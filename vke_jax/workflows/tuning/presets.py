@@ -28,8 +28,86 @@ TUNE_TARGETS = ("q", "r", "burckhardt", "lambda-noise", "tire")
 # frozen lateral one (-3.7%). PKX1's minimum is 15-19% low (a design-model bias), and the
 # common scale of PDX1 and PDY1 is lambda's.
 DEFAULT_TIRE_KEYS = ("PDX1", "PKY1")
-# The keys of `vke tune --init` (see `initial_model`).
+# The keys of `vke tune --init` (see `initial_model`); besides these, "q_<state>" and
+# "r_<measurement>" name one diagonal entry of Q or R (`entry_keys`).
 INIT_KEYS = ("c1", "c2", "c3", "q_lambda", "q", "r")
+
+
+def is_entry_key(key: str) -> bool:
+    """Whether `key` has the form of a Q or R diagonal entry's key ("q_vx", "r_ax")."""
+    return key.startswith(("q_", "r_")) and len(key) > 2 and key != "q_lambda"
+
+
+def entry_keys(model) -> dict[str, tuple[str, int]]:
+    """The keys of the diagonal entries of a design model's Q and R.
+
+    Args:
+        model: a design model with `state_names` (Q is n x n) and `measurement_names` (R).
+
+    Returns:
+        {"q_<state>": ("Q", i), "r_<measurement>": ("R", j)} in the models' order.
+
+    Example:
+        >>> from vke_jax.estimators import default_nd_model
+        >>> keys = entry_keys(default_nd_model())
+        >>> keys["q_vx"], keys["q_tau_r"], keys["r_ax"]
+        (('Q', 0), ('Q', 11), ('R', 3))
+    """
+    out = {f"q_{n}": ("Q", i) for i, n in enumerate(model.state_names)}
+    out.update({f"r_{n}": ("R", j) for j, n in enumerate(model.measurement_names)})
+    return out
+
+
+def _entry(model, key: str, flag: str, est_name: str) -> tuple[str, int]:
+    keys = entry_keys(model)
+    if key not in keys:
+        wanted = "q_<state>" if key.startswith("q_") else "r_<measurement>"
+        raise ValueError(f"{flag} {key}: {est_name}'s design model has no such entry; a "
+                         f"{wanted} key is one of "
+                         f"{', '.join(k for k in keys if k[0] == key[0])}.")  # fmt: skip
+    return keys[key]
+
+
+def held_entries(
+    estimator: str | AbstractEstimator, targets: Sequence[str], keys: Sequence[str]
+) -> dict[str, np.ndarray]:
+    """The masks that hold diagonal entries of Q or R at their start (`vke tune --hold`).
+
+    Args:
+        estimator: a registered name or an estimator with a design model.
+        targets: the tuning targets: a "q_<state>" key needs "q", an "r_<measurement>" "r".
+        keys: entry keys (`entry_keys`), e.g. ("q_tau_f", "q_tau_r").
+
+    Returns:
+        {"Q": bool (n,), "R": bool (m,)} (True: held), for the matrices with a held entry;
+        the `held` argument of `fit` for the "q" and "r" trainables.
+
+    Raises:
+        ValueError: an unknown key, one whose target is not tuned, or every entry held.
+
+    Example:
+        >>> masks = held_entries("nd", ("q",), ("q_tau_f", "q_tau_r"))
+        >>> masks["Q"].nonzero()[0].tolist()
+        [10, 11]
+    """
+    est = tunable_estimator(estimator)
+    model = est.model
+    masks: dict[str, np.ndarray] = {}
+    for key in keys:
+        if not is_entry_key(key):
+            raise ValueError(f"--hold {key}: name a diagonal entry as q_<state> or "
+                             "r_<measurement>, e.g. q_tau_f.")  # fmt: skip
+        matrix, i = _entry(model, key, "--hold", est.name)
+        if matrix.lower() not in targets:
+            raise ValueError(f"--hold {key} holds an entry of {matrix}, which is not tuned: "
+                             f"add {matrix.lower()} to --tune.")  # fmt: skip
+        n = getattr(model, matrix).shape[0]
+        masks.setdefault(matrix, np.zeros(n, bool))[i] = True
+    for matrix, mask in masks.items():
+        if mask.all():
+            raise ValueError(f"--hold holds every diagonal entry of {matrix}: drop "
+                             f"{matrix.lower()} from --tune instead.")  # fmt: skip
+    return masks
 
 
 def has_tire(model) -> bool:
@@ -148,7 +226,8 @@ def initial_model(
             coefficients [-]), q_lambda (lambda's random-walk intensity [1/s]), q and r
             (Q = q I, R = r I in the model's units); or, for a model with a Magic Formula
             tyre, any `.tir` coefficient (e.g. PKX1=17.3): the filter's start, while the
-            simulated plant keeps the tyre it was given (a recovery run).
+            simulated plant keeps the tyre it was given (a recovery run); "q_<state>" and
+            "r_<measurement>" (`entry_keys`) set one diagonal entry, after q and r.
 
     Raises:
         ValueError: an unknown key, or one the estimator's model does not have.
@@ -156,10 +235,11 @@ def initial_model(
     est = tunable_estimator(estimator)
     model = est.model
     mf_keys = [k for k in init if k in coefficient_names()]
-    unknown = [k for k in init if k not in INIT_KEYS and k not in mf_keys]
+    unknown = [k for k in init if k not in INIT_KEYS and k not in mf_keys and not is_entry_key(k)]
     if unknown:
-        raise ValueError(f"unknown --init keys {unknown}; use {', '.join(INIT_KEYS)} or, with "
-                         "a Magic Formula tyre (--tire), its .tir coefficients.")  # fmt: skip
+        raise ValueError(f"unknown --init keys {unknown}; use {', '.join(INIT_KEYS)}, "
+                         "q_<state>, r_<measurement> or, with a Magic Formula tyre (--tire), "
+                         "its .tir coefficients.")  # fmt: skip
     if mf_keys:
         if not isinstance(getattr(model, "tire", None), MagicFormulaParams):
             raise ValueError(f"--init {mf_keys[0]} is a Magic Formula coefficient: it needs "
@@ -177,6 +257,10 @@ def initial_model(
         model = eqx.tree_at(lambda m: m.Q, model, init["q"] * jnp.eye(model.Q.shape[0]))
     if "r" in init:
         model = eqx.tree_at(lambda m: m.R, model, init["r"] * jnp.eye(model.R.shape[0]))
+    for key in (k for k in init if is_entry_key(k)):
+        matrix, i = _entry(model, key, "--init", est.name)
+        value = getattr(model, matrix).at[i, i].set(init[key])
+        model = eqx.tree_at(lambda m, a=matrix: getattr(m, a), model, value)
     if "q_lambda" in init:
         i = lambda_index(model)
         if i is None:

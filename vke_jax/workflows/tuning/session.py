@@ -18,6 +18,7 @@ from .losses import DEFAULT_SCALES, make_loss, tunable_estimator
 from .presets import (
     DEFAULT_TIRE_KEYS,
     has_tire,
+    held_entries,
     initial_model,
     nll_settings,
     preset_trainables,
@@ -148,6 +149,7 @@ def run_tuning(
     plant_tire=None,
     vehicle=None,
     maneuvers: Sequence[str] = ("thesis",),
+    hold: Sequence[str] = (),
 ) -> TuningOutcome:
     """Tune an estimator's design model on the simulated thesis manoeuvre (`vke tune`), or
     on several manoeuvres at once.
@@ -176,11 +178,14 @@ def run_tuning(
             the estimator's design model the same car (`vke tune --vehicle` does).
         maneuvers: names of `MANEUVERS` to tune on, each with the same seeds and offset; the
             loss is the mean of theirs (`stack_batches`).
+        hold: diagonal entries of Q or R held at their start while the rest of the "q" or
+            "r" target is tuned, as "q_<state>" / "r_<measurement>" keys (`held_entries`).
 
     Returns:
-        A `TuningOutcome`; with the "tire" target and a Magic Formula plant tyre its report
-        also has "tire_coefficients": {key: {"start", "tuned", "plant"}} (a recovery run's
-        result against the plant's values).
+        A `TuningOutcome`; its report has "held" (the `hold` keys) when some are held;
+        with the "tire" target and a Magic Formula plant tyre its report also has
+        "tire_coefficients": {key: {"start", "tuned", "plant"}} (a recovery run's result
+        against the plant's values).
 
     Raises:
         ValueError: bad arguments, found before any simulation.
@@ -199,6 +204,7 @@ def run_tuning(
             raise ValueError(f"a tire was given but {est.name}'s design model has none.")
         est = est.replace(model=eqx.tree_at(lambda m: m.tire, est.model, tire))
     trainables = tuple(preset_trainables(est, targets, tire_keys=tire_keys))
+    held = held_entries(est, targets, hold)
     nll = nll_settings(est, loss, nll_dof, smoothing_s, rate)
     given = initial_model(est, targets, init or {})
     model0 = given
@@ -232,13 +238,15 @@ def run_tuning(
     say(f"tuning {', '.join(t.name for t in trainables)} by the {loss} loss "
         f"({gradient}-mode gradient)")  # fmt: skip
     result = fit(model0, trainables, loss_fn, train, learning_rate=learning_rate, steps=steps,
-                 gradient=gradient, progress=progress)  # fmt: skip
+                 gradient=gradient, progress=progress, held=held)  # fmt: skip
     after = {"train": result.final_loss, "test": float(loss_jit(result.params, test))}
     losses = {k: {"before": before[k], "after": after[k]} for k in ("train", "test")}
     report = tuning_report(est, targets, loss, trainables=trainables, result=result,
                            given=given, start_model=model0, losses=losses, test=test,
                            scales=scales, nll=nll, gradient=gradient, started=started,
                            maneuvers=maneuvers)  # fmt: skip
+    if hold:
+        report["held"] = list(hold)
     if "tire" in targets and isinstance(plant_tire, MagicFormulaParams):
         # A recovery run (`--init PKX1=...`) is judged against the plant's tyre.
         report["tire_coefficients"] = {
