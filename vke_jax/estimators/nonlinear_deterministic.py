@@ -42,15 +42,16 @@ DEFAULT_ND_Q_LAMBDA = 0.01
 # decay to a denormal: the damped suspension forgets its start), a trace on the wheel speeds
 # (they follow the tire forces and the wheel torques), lambda's random walk, and the wheel
 # torques' random walk (the brake and drive torques the ND filter does not know; a brake
-# applied or released is the torque jump test's). Every entry but the torques' is the
-# output of `vke tune --filter nd --tune q --loss consistency --maneuvers
+# applied or released is the torque jump test's). The output, rounded to two digits, of
+# `vke tune --filter nd --tune q --loss consistency --maneuvers
 # thesis,step-steer,sine-dwell,friction-step --train-seeds 4 --test-seeds 2 --steps 15`
-# from a grid point, rounded to two digits; the tuner raised the torques' walk to 3-4.5e4,
-# which left the step steer's ANIS inside its bounds on 89.9% of 1,000 runs' samples (the
-# target is 90%), and 2e4 (the grid's) gives 91.5% (docs/model.md, "Honest uncertainty").
-DEFAULT_ND_Q = {"vx": 7.8e-8, "vy": 2.1e-6, "r": 3.2e-8, "z_s": 7.3e-11, "z_s_dot": 7.0e-10,
-                "theta": 8.7e-11, "theta_dot": 7.8e-10, "omega_f": 4.3e-9, "omega_r": 4.6e-9,
-                "lam": 4.5e-7, "tau_f": 2e4, "tau_r": 2e4}  # fmt: skip
+# started (`--init q_vx=...`) from a grid point and with the torques' walk held at the
+# grid's 2e4 (`--hold q_tau_f,q_tau_r`): tuned too, it rose to 3-4.5e4 and left the step
+# steer's ANIS inside its bounds on 89.9% of 1,000 runs' samples, under the 90% target
+# (docs/model.md, "Honest uncertainty", gives the whole command and the measurements).
+DEFAULT_ND_Q = {"vx": 7.8e-8, "vy": 2.3e-6, "r": 3.2e-8, "z_s": 7.3e-11, "z_s_dot": 7.0e-10,
+                "theta": 8.6e-11, "theta_dot": 7.9e-10, "omega_f": 4.8e-9, "omega_r": 5.3e-9,
+                "lam": 1.1e-6, "tau_f": 2e4, "tau_r": 2e4}  # fmt: skip
 # k of lambda's gain factor in the default ND filter (`NDWheelStateModel.gain_scale`):
 # lambda takes half its optimal gain where its sensitivity is 3 of its standard deviations.
 # Without it the coasting after the thesis manoeuvre's release pulls lambda down by the
