@@ -234,3 +234,30 @@ def test_capability_errors_exit_2(tmp_path, capsys, argv, message):
         base[flag] = value
     assert main(["tune"] + [x for kv in base.items() for x in kv]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_the_documented_nd_noise_command_parses_and_starts_at_its_grid_point():
+    """docs/model.md's command behind `DEFAULT_ND_Q` stays runnable: it parses, starts at the
+    grid point it names and holds the torques' walk at the shipped value."""
+    import pathlib
+    import re
+    import shlex
+
+    from vke_jax.cli import build_parser
+    from vke_jax.estimators import DEFAULT_ND_Q
+    from vke_jax.workflows.tuning import held_entries, initial_model
+
+    docs = (pathlib.Path(__file__).parents[1] / "docs" / "model.md").read_text()
+    block = re.search(r"```bash\n(vke tune --filter nd --tune q --loss consistency.*?)```",
+                      docs, re.S)  # fmt: skip
+    assert block is not None
+    argv = shlex.split(block.group(1).replace("\\\n", " "))[1:]
+    args = build_parser().parse_args(argv)
+    assert args.filter == "nd" and args.loss == "consistency" and len(args.maneuvers) == 4
+    start = np.diagonal(np.asarray(initial_model(args.filter, args.tune, args.init).Q))
+    names = ("vx", "vy", "r", "z_s", "z_s_dot", "theta", "theta_dot", "omega_f", "omega_r",
+             "lam", "tau_f", "tau_r")  # fmt: skip
+    np.testing.assert_array_equal(start, [args.init[f"q_{n}"] for n in names])
+    held = held_entries(args.filter, args.tune, args.hold)["Q"]
+    assert [names[i] for i in held.nonzero()[0]] == ["tau_f", "tau_r"]
+    assert all(args.init[f"q_{n}"] == DEFAULT_ND_Q[n] for n in ("tau_f", "tau_r"))
