@@ -160,7 +160,10 @@ def _seconds(text: str) -> float:
 
 def _init(text: str) -> dict[str, float]:
     # A .tir coefficient starts the filter's Magic Formula tyre there (`initial_model`).
+    # The entry keys (q_<state>, r_<measurement>) are checked against the filter's model
+    # later (`initial_model`).
     tir_keys = coefficient_names()
+    keys = []
     for item in (v for v in text.split(",") if v.strip()):
         key = item.partition("=")[0].strip()
         if key not in INIT_KEYS and key not in tir_keys and not is_entry_key(key):
@@ -168,9 +171,8 @@ def _init(text: str) -> dict[str, float]:
                 f"unknown --init key {key!r}; use {', '.join(INIT_KEYS)}, q_<state>, "
                 "r_<measurement> or, with --tire, a .tir coefficient such as PKX1"
             )
-    # The entry keys are checked against the filter's model later (`initial_model`).
-    entries = [k.partition("=")[0].strip() for k in text.split(",") if "=" in k]
-    return _key_values(text, "--init", (*INIT_KEYS, *tir_keys, *filter(is_entry_key, entries)))
+        keys.append(key)
+    return _key_values(text, "--init", keys)
 
 
 def _scales(text: str) -> dict[str, float]:
