@@ -6,6 +6,7 @@ from types import SimpleNamespace
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import vke_jax as vk
@@ -299,6 +300,10 @@ def test_held_entries_stay_exactly_while_the_rest_is_tuned():
     # Held to the log-transform's rounding.
     assert abs(diagonal[1] - 4.0) < 1e-14 and np.all(diagonal[[0, 2]] < 3.0)
     np.testing.assert_allclose(result.history["Q"][:, 1, 1], 4.0, rtol=1e-15)
+    # Also with an optimiser whose update does not vanish with the gradient.
+    decayed = fit(params, trainables, loss, None, optimizer=optax.adamw(0.1, weight_decay=0.5),
+                  steps=20, held={"Q": mask}, progress=False)  # fmt: skip
+    assert abs(np.asarray(decayed.params["Q"])[1, 1] - 4.0) < 1e-14
     with pytest.raises(ValueError, match="held entries of 'R', which is not a trainable"):
         fit(params, trainables, loss, None, held={"R": mask}, progress=False)
     with pytest.raises(ValueError, match=r"held mask of 'Q' has shape \(2,\)"):

@@ -111,8 +111,7 @@ def _held_masks(held, theta) -> dict[str, np.ndarray]:
 
 
 def _hold(masks: Mapping[str, np.ndarray]) -> optax.GradientTransformation:
-    # The held entries' gradients zeroed before the optimiser: Adam's moments of them stay
-    # 0, and so do their updates (exactly).
+    # Zeroes the held entries of the gradients or updates it is given.
     def zero_held(updates, params=None):
         del params
         return {k: jnp.where(masks[k], 0.0, u) if k in masks else u for k, u in updates.items()}
@@ -124,7 +123,10 @@ def _optimizer(optimizer, learning_rate, frozen, names, masks) -> optax.Gradient
     # Frozen trainables get zero updates: the gradient program stays the one of all leaves.
     optimizer = optax.adam(learning_rate) if optimizer is None else optimizer
     if masks:
-        optimizer = optax.chain(_hold(masks), optimizer)
+        # Before the optimiser, so that held entries stay out of its statistics (moments,
+        # global norms); after it too, so that a caller's optimiser whose update does not
+        # vanish with the gradient (weight decay) leaves them exactly where they started.
+        optimizer = optax.chain(_hold(masks), optimizer, _hold(masks))
     if not frozen:
         return optimizer
     labels = {n: "frozen" if n in frozen else "tuned" for n in names}
