@@ -18,9 +18,9 @@ from vke_jax.estimators import (
     run_kinematic,
 )
 from vke_jax.evaluation.metrics import rmse, window_mask
-from vke_jax.filters.ekf import run_filter
+from vke_jax.filters.ekf import FilterOptions, predict_with_transition, run_filter
 from vke_jax.filters.models.kinematic import kinematic_estimate
-from vke_jax.filters.models.linear_stochastic import LinearStochasticModel
+from vke_jax.filters.models.linear_stochastic import LinearStochasticModel, ls_initial_state
 from vke_jax.filters.models.nonlinear_deterministic import (
     NonlinearDeterministicModel,
     nd_initial_state,
@@ -374,3 +374,30 @@ def test_nd_lambda_walks_while_the_tires_coast_and_not_while_they_work(traj):
     coasting, working = np.diag(coasting), np.diag(working)
     assert math.isclose(coasting[9], dt * DEFAULT_ND_Q_LAMBDA_COASTING, rel_tol=1e-6)
     assert 0 <= working[9] < 1e-3 * coasting[9]
+
+
+def test_structured_ls_propagation_equals_the_dense_one_on_a_full_run():
+    # The thesis record (3 s at 1 kHz) with the thesis' LS, whose lateral forces blow up
+    # after 1.8 s: rounding differences would grow there if the two forms differed.
+    full = simulate(VehicleParams(), BurckhardtParams(), ThesisManeuver(), rate=RATE,
+                    duration=3.0)  # fmt: skip
+    model = LinearStochasticModel(Q=jnp.linspace(0.05, 0.2, 17))  # a diagonal, not c I
+    us, zs = model.signals(full.inputs[:, 0], full.inputs[:, 1],
+                           sample_sensors(full, key=jax.random.key(1)))  # fmt: skip
+    x0, P0 = ls_initial_state(0.5)
+    runs = [jax.jit(lambda us, zs, s=s: run_filter(
+        model, x0, P0, full.ts, us, zs, options=FilterOptions(structured=s)))(us, zs)
+        for s in (True, False)]  # fmt: skip
+    structured, dense = runs
+    assert not bool(dense.diverged)
+    for name in ("x", "P_diag", "outputs", "outputs_std", "innovation", "loglik"):
+        a, b = np.asarray(getattr(structured, name)), np.asarray(getattr(dense, name))
+        scale = np.max(np.abs(b), axis=0)  # per column: forces in N beside rates in rad/s
+        assert np.max(np.abs(a - b) / np.where(scale > 0, scale, 1.0)) <= 1e-12, name
+    # The transition the smoother uses, over several sub-steps from a state off the record.
+    x, P = structured.x[1500], jnp.diag(structured.P_diag[1500]) + 0.1
+    dt = jnp.asarray(0.004)
+    a = predict_with_transition(model, x, P, us[1500], dt, substeps=3)
+    b = predict_with_transition(model, x, P, us[1500], dt, substeps=3, structured=False)
+    for p, q in zip(a, b, strict=True):
+        np.testing.assert_allclose(p, q, rtol=1e-13, atol=1e-13 * float(jnp.max(jnp.abs(q))))

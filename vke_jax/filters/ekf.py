@@ -121,6 +121,27 @@ class AbstractDesignModel(eqx.Module):
         """
         return "taylor"
 
+    def propagate_covariance(
+        self,
+        A: Float[Array, "n n"],
+        P: Float[Array, "n n"],
+        G: Float[Array, "n n"],
+        h: Float[Array, ""],
+    ) -> tuple[Float[Array, "n n"], Float[Array, "n n"]] | None:
+        """The discrete covariance propagation over a (sub)step h [s] written for the model's
+        own structure, or None (the default): the core's dense form.
+
+        A model whose A = df/dx has a known sparsity (a block that does not depend on the
+        state, rows that are zero) can return (Phi P Phi^T + Qd, Phi) computed block by
+        block, with Phi = I + A h + (A h)^2/2 and Qd the model's `noise_discretisation` of
+        G = L Q L^T, the numbers of the dense form to rounding. A: (n, n) the Jacobian at
+        the sub-step's start (from `jax.jacfwd`). P: (n, n) the covariance. The core
+        symmetrises the result and adds the measured inputs' noise. `FilterOptions(
+        structured=False)` runs the dense form instead (the reference the tests compare
+        against).
+        """
+        return None
+
     def noise_input(self, x: Float[Array, " n"], u: Float[Array, " p"]) -> Float[Array, "n q"]:
         """L = df/dw; the identity unless a model says otherwise."""
         return jnp.eye(x.shape[0], dtype=x.dtype)
@@ -252,6 +273,8 @@ class FilterOptions(eqx.Module):
         checkpoint: `jax.checkpoint` the scan step (reverse mode stores only the carry).
         constrain: apply the model's `state_bounds` after every (sub-)update by Gaussian
             PDF truncation (`filters.constraints`).
+        structured: propagate the covariance with the model's `propagate_covariance` where
+            it has one; False: the dense form (the reference, same numbers to rounding).
     """
 
     substeps: int = eqx.field(static=True, default=1)
@@ -262,6 +285,7 @@ class FilterOptions(eqx.Module):
     full_covariance: bool = eqx.field(static=True, default=False)
     checkpoint: bool = eqx.field(static=True, default=True)
     constrain: bool = eqx.field(static=True, default=False)
+    structured: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
         if not (isinstance(self.substeps, int) and self.substeps >= 1):
@@ -335,13 +359,17 @@ def predict(
     dt: Float[Array, ""],
     *,
     substeps: int = 1,
+    structured: bool = True,
 ) -> tuple[Float[Array, " n"], Float[Array, "n n"]]:
     """Propagate (x, P) over an interval dt [s] with the input u held (zero-order hold).
+
+    `structured`: use the model's `propagate_covariance` where it has one (False: the dense
+    form).
 
     Returns:
         (x, P) at the end of the interval.
     """
-    return _predict(model, x, P, u, dt, substeps, transition=False)
+    return _predict(model, x, P, u, dt, substeps, transition=False, structured=structured)
 
 
 def predict_with_transition(
@@ -352,6 +380,7 @@ def predict_with_transition(
     dt: Float[Array, ""],
     *,
     substeps: int = 1,
+    structured: bool = True,
 ) -> tuple[Float[Array, " n"], Float[Array, "n n"], Float[Array, "n n"]]:
     """`predict`, and the transition matrix of its covariance propagation.
 
@@ -363,10 +392,10 @@ def predict_with_transition(
     Returns:
         (x, P, Phi) at the end of the interval; Phi (n, n).
     """
-    return _predict(model, x, P, u, dt, substeps, transition=True)
+    return _predict(model, x, P, u, dt, substeps, transition=True, structured=structured)
 
 
-def _predict(model, x, P, u, dt, substeps, *, transition):
+def _predict(model, x, P, u, dt, substeps, *, transition, structured=True):
     n = x.shape[0]
     eye = jnp.eye(n, dtype=x.dtype)
     Q = model.process_noise()
@@ -384,20 +413,28 @@ def _predict(model, x, P, u, dt, substeps, *, transition):
             k1, (A, B) = value_and_jacobian(model.dynamics, (0, 1), x, u)
         L = model.noise_input(x, u)
         G = L @ Q @ L.T
-        Ah = A * h
-        Phi = eye + Ah + 0.5 * Ah @ Ah
-        if midpoint_noise:
-            # h Phi(h/2) G Phi(h/2)^T: the same to O(h^2), positive semi-definite always.
-            half = eye + 0.5 * Ah
-            Qd = h * (half @ G @ half.T)
+        # The held input's noise is one draw per sample: over the substeps the terms add up
+        # to B Sigma_u B^T dt^2.
+        input_noise = None if Sigma_u is None else (h * dt) * (B @ Sigma_u @ B.T)
+        propagated = model.propagate_covariance(A, P, G, h) if structured else None
+        if propagated is None:
+            Ah = A * h
+            Phi = eye + Ah + 0.5 * Ah @ Ah
+            if midpoint_noise:
+                # h Phi(h/2) G Phi(h/2)^T: the same to O(h^2), positive semi-definite always.
+                half = eye + 0.5 * Ah
+                Qd = h * (half @ G @ half.T)
+            else:
+                AG = A @ G
+                Qd = G * h + 0.5 * h * h * (AG + AG.T)
+            if input_noise is not None:
+                Qd = Qd + input_noise
+            P_next = Phi @ P @ Phi.T + Qd
         else:
-            AG = A @ G
-            Qd = G * h + 0.5 * h * h * (AG + AG.T)
-        if Sigma_u is not None:
-            # The held input's noise is one draw per sample: over the substeps the terms
-            # add up to B Sigma_u B^T dt^2.
-            Qd = Qd + (h * dt) * (B @ Sigma_u @ B.T)
-        P = symmetrize(Phi @ P @ Phi.T + Qd)
+            P_next, Phi = propagated
+            if input_noise is not None:
+                P_next = P_next + input_noise
+        P = symmetrize(P_next)
         return _rk4(f, x, h, k1), P, Phi
 
     def one(carry, _):
@@ -709,10 +746,12 @@ def _step(model, state, t, u, z, options, *, transition):
     dt = t - state.t
     if transition:
         x_pred, P_pred, Phi = predict_with_transition(
-            model, state.x, state.P, state.u, dt, substeps=options.substeps
-        )
+            model, state.x, state.P, state.u, dt, substeps=options.substeps,
+            structured=options.structured,
+        )  # fmt: skip
     else:
-        x_pred, P_pred = predict(model, state.x, state.P, state.u, dt, substeps=options.substeps)
+        x_pred, P_pred = predict(model, state.x, state.P, state.u, dt, substeps=options.substeps,
+                                 structured=options.structured)  # fmt: skip
         Phi = None
 
     P_pred, prior = _prior_terms(model, x_pred, P_pred, z, u, dt)

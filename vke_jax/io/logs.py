@@ -98,30 +98,45 @@ def csv_blocks(
         except (csv.Error, UnicodeDecodeError) as err:
             raise ValueError(f"log file {path!r} is not a readable CSV file: {err}.") from None
         index = header_index(header, needed, f"log file {path!r}")
-        order = [(c, index[c]) for c in needed]
         width = max(index.values()) + 1
-        buf = {c: [] for c in needed}
+        rows, lines = [], []
         line = 1
         try:
             for row in reader:
                 line += 1
-                if not row or all(not cell.strip() for cell in row):
+                if not row or (not row[0].strip() and all(not c.strip() for c in row)):
                     continue  # a blank line (e.g. at the end of the file) carries nothing
                 if len(row) < width:
                     raise ValueError(
                         f"line {line} of {path!r} has {len(row)} cells, fewer than the header says."
                     )
-                for c, j in order:
-                    buf[c].append(parse_cell(row[j], c, f"line {line}"))
-                if len(buf[needed[0]]) == chunk_rows:
-                    yield {c: np.asarray(v, float) for c, v in buf.items()}
-                    buf = {c: [] for c in needed}
+                rows.append(row)
+                lines.append(line)
+                if len(rows) == chunk_rows:
+                    yield _parse_block(rows, lines, needed, index)
+                    rows, lines = [], []
         except (csv.Error, UnicodeDecodeError) as err:
             raise ValueError(
                 f"log file {path!r}, line {line}: not readable as CSV: {err}."
             ) from None
-        if buf[needed[0]]:
-            yield {c: np.asarray(v, float) for c, v in buf.items()}
+        if rows:
+            yield _parse_block(rows, lines, needed, index)
+
+
+def _parse_block(rows, lines, needed, index) -> dict[str, np.ndarray]:
+    """The needed columns of a block of CSV rows as float64 arrays (`parse_cell`'s rules)."""
+    block = {}
+    for c in needed:
+        j = index[c]
+        cells = [row[j] for row in rows]
+        try:
+            # numpy's float() of every cell in one call; an empty or "na" cell, or one that
+            # is not a number, takes the cell-by-cell path (its NaNs and its messages).
+            block[c] = np.array(cells, dtype=float)
+        except ValueError:
+            block[c] = np.array([parse_cell(text, c, f"line {k}")
+                                 for text, k in zip(cells, lines, strict=True)], float)  # fmt: skip
+    return block
 
 
 def as_columns(data, needed: Sequence[str]) -> dict[str, np.ndarray]:

@@ -63,6 +63,7 @@ import contextlib
 import dataclasses
 import math
 import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import equinox as eqx
@@ -646,14 +647,19 @@ def estimate(
 def _write_table(handle, table: np.ndarray) -> None:
     """Write a float table as CSV rows: what `io.tables.write_rows` writes (repr of each
     float, an empty cell for NaN/inf, csv's \\r\\n line ends), one format per row."""
-    line = ",".join(["%r"] * table.shape[1]) + "\r\n"
-    finite = np.isfinite(table).all(axis=1)
-    rows = table.tolist()
-    if finite.all():
+    finite = np.isfinite(table)
+    # A column without a finite cell (an output the estimator does not give, e.g. lam for
+    # ls) is an empty cell in the row format, so its rows still take the one-format path.
+    empty = ~finite.any(axis=0)
+    line = ",".join(["" if e else "%r" for e in empty.tolist()]) + "\r\n"
+    rows = table[:, ~empty].tolist()
+    ok = finite[:, ~empty].all(axis=1)
+    if ok.all():
         handle.write("".join([line % tuple(r) for r in rows]))
         return
-    handle.write("".join([line % tuple(r) if ok else ",".join(map(format_cell, r)) + "\r\n"
-                          for r, ok in zip(rows, finite.tolist(), strict=True)]))  # fmt: skip
+    cells = zip(rows, table.tolist(), ok.tolist(), strict=True)
+    handle.write("".join([line % tuple(r) if k else ",".join(map(format_cell, full)) + "\r\n"
+                          for r, full, k in cells]))  # fmt: skip
 
 
 def estimate_csv(
@@ -733,22 +739,31 @@ def estimate_csv(
     # The smoother's moments beside the output (on the disk it is written to, not a /tmp
     # that may be in memory).
     store = _moment_store(x0, smooth, os.path.dirname(os.path.abspath(out)))
-    with store as runner.store, atomic_open(out, newline="") as handle:
+    # One writer thread: a block's rows are formatted and written while the filter runs the
+    # next block (XLA computes without holding the GIL). Its executor exits before the
+    # atomic file, so a failure still leaves nothing half-written.
+    with store as runner.store, atomic_open(out, newline="") as handle, \
+            ThreadPoolExecutor(1) as writer:  # fmt: skip
         write_rows(handle, [columns])
         if held_blocks is None:
             blocks = (validator.block(b) for b in csv_blocks(path, needed, chunk_size))
         else:
             held_blocks.reverse()  # popped in order: each block is freed once written
             blocks = (held_blocks.pop() for _ in range(len(held_blocks)))
+        written = None
         for cols in blocks:
             start_row = runner.rows
             table = runner.block(cols)
             if smooth:
                 held.append(({c: cols[c] for c in ("t", *est.signal_names)}, table))
                 continue
-            _write_table(handle, table)
+            if written is not None:
+                written.result()  # in order, and a failed write stops the run
+            written = writer.submit(_write_table, handle, table)
             offset = (-start_row) % keep_every
             kept.append(table[offset::keep_every])
+        if written is not None:
+            written.result()
         if smooth:
             cols = {c: np.concatenate([b[c] for b, _ in held]) for c in held[0][0]}
             table = np.concatenate([t for _, t in held])

@@ -99,6 +99,27 @@ class LinearStochasticModel(AbstractDesignModel):
     def process_noise(self):
         return self.Q
 
+    def propagate_covariance(self, A, P, G, h):
+        # A = [[A_bb, A_bf], [0, N]]: the 5 body rows (b) depend on the state, the 12 force
+        # rows (f) are four triple integrators, N a shift within each chain, whatever the
+        # state. Phi_ff = I + N h + (N h)^2/2 is then a shift-and-add, Phi_fb = 0, and the
+        # products need no dense 17x17 matrix: ~5x fewer flops than the dense form.
+        k = _BODY
+        Ah_bb, Ah_bf = A[:k, :k] * h, A[:k, k:] * h
+        Phi_bb = jnp.eye(k, dtype=A.dtype) + Ah_bb + 0.5 * Ah_bb @ Ah_bb
+        Phi_bf = Ah_bf + 0.5 * (Ah_bb @ Ah_bf + _shift_columns(Ah_bf) * h)
+        M_b = Phi_bb @ P[:k] + Phi_bf @ P[k:]  # rows b of Phi P
+        M_f = _chains(P[k:], h)  # rows f of Phi P
+        P_bb = M_b[:, :k] @ Phi_bb.T + M_b[:, k:] @ Phi_bf.T
+        P_bf = _chains(M_b[:, k:].T, h).T
+        P_ff = _chains(M_f[:, k:].T, h).T
+        AG = jnp.concatenate([A[:k] @ G, _shift_rows(G[k:])])
+        Qd = G * h + 0.5 * h * h * (AG + AG.T)
+        P_next = jnp.block([[P_bb, P_bf], [P_bf.T, P_ff]]) + Qd
+        zeros = jnp.zeros((A.shape[0] - k, k), A.dtype)
+        Phi_ff = _chains(jnp.eye(A.shape[0] - k, dtype=A.dtype), h)
+        return P_next, jnp.block([[Phi_bb, Phi_bf], [zeros, Phi_ff]])
+
     def measurement_noise(self):
         return self.R
 
@@ -123,6 +144,29 @@ class LinearStochasticModel(AbstractDesignModel):
                 "without a torque signal use the ND filter."
             )
         return select_signals(self, sensor_record(delta, Tb, z))
+
+
+_BODY = 5  # vx, vy, r, omega_f, omega_r; then the four force chains (f, f', f'')
+
+
+def _chains(X, h):
+    """Phi_ff X for X (12, k) with the rows in chains of (f, f', f''): f + h f' + h^2/2 f'',
+    f' + h f'', f'' (I + N h + (N h)^2/2 of a triple integrator)."""
+    c = X.reshape(4, 3, *X.shape[1:])
+    f0, f1, f2 = c[:, 0], c[:, 1], c[:, 2]
+    return jnp.stack([f0 + h * f1 + (0.5 * (h * h)) * f2, f1 + h * f2, f2], 1).reshape(X.shape)
+
+
+def _shift_rows(X):
+    """N X for X (12, k): each chain's rows (f, f', f'') become (f', f'', 0)."""
+    c = X.reshape(4, 3, *X.shape[1:])
+    return jnp.concatenate([c[:, 1:], jnp.zeros_like(c[:, :1])], 1).reshape(X.shape)
+
+
+def _shift_columns(X):
+    """X N for X (k, 12): each chain's columns (f, f', f'') become (0, f, f')."""
+    c = X.reshape(X.shape[0], 4, 3)
+    return jnp.concatenate([jnp.zeros_like(c[:, :, :1]), c[:, :, :2]], 2).reshape(X.shape)
 
 
 def ls_initial_state(
