@@ -45,7 +45,12 @@ def _peak_bytes(compiled) -> float:
 
 
 def measure(
-    filter_kind: str, batch_size: int, checkpoint: bool, repeats: int, gradient: str = "reverse"
+    filter_kind: str,
+    batch_size: int,
+    checkpoint: bool,
+    repeats: int,
+    gradient: str = "reverse",
+    structured: bool = True,
 ) -> dict:
     traj = vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.ThesisManeuver())
     keys = jax.vmap(jax.random.key)(jnp.arange(batch_size))
@@ -55,7 +60,7 @@ def measure(
     model = est.model
     # The tire shape where the model has one (ND), else the process noise (LS).
     targets = ["burckhardt"] if hasattr(model, "tire") else ["q"]
-    options = dataclasses.replace(est.options, checkpoint=checkpoint)
+    options = dataclasses.replace(est.options, checkpoint=checkpoint, structured=structured)
     trainables = preset_trainables(est, targets)
     loss = make_loss("rmse", est, options=options)
     theta = initial_unconstrained(model, trainables)
@@ -75,8 +80,8 @@ def measure(
     t_vag = _best(lambda: vag(theta, batch), repeats)
     gib = 2.0**30
     return {"filter": filter_kind, "B": batch_size, "checkpoint": checkpoint,
-            "gradient": gradient, "grad_compile_s": compile_s, "forward_s": t_fwd,
-            "value_and_grad_s": t_vag, "ratio": t_vag / t_fwd,
+            "gradient": gradient, "structured": structured, "grad_compile_s": compile_s,
+            "forward_s": t_fwd, "value_and_grad_s": t_vag, "ratio": t_vag / t_fwd,
             "forward_GiB": _peak_bytes(fwd) / gib, "grad_GiB": _peak_bytes(vag) / gib}  # fmt: skip
 
 

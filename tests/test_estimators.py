@@ -182,3 +182,14 @@ def test_a_record_of_the_wrong_width_is_refused(record):
 
     with pytest.raises(ValueError, match=r"sensor record z must have shape \(T, 5\)"):
         sensor_record(traj.inputs[:, 0], None, z[:, :4])
+
+
+def test_a_package_estimator_first_built_inside_a_trace_works_in_the_next_trace():
+    # A first call of a package factory under jit must not cache that trace's tracers.
+    from vke_jax.estimators._base import estimator_factory
+
+    factory = estimator_factory(lambda: vk.LinearStochasticModel(Q=0.2))
+    first = jax.jit(lambda x: x + factory().Q.sum())(1.0)
+    second = jax.jit(lambda x: x * factory().Q.sum())(2.0)
+    assert float(first) == pytest.approx(1.0 + 0.2 * 17) and float(second) == pytest.approx(6.8)
+    assert not isinstance(factory().Q, jax.core.Tracer)

@@ -19,10 +19,12 @@ subclasses `AbstractEstimator`.
 
 import abc
 import dataclasses
+import functools
 import math
 from collections.abc import Mapping
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -43,6 +45,30 @@ LOG_PRIOR_VAR = {"vx": 1.0, "vy": 1.0, "r": 0.01, "lam": 1.0, "omega": 1.0,
                  "suspension": 1.0, "force": 1e6, "torque": 1e6}  # fmt: skip
 THESIS_P0 = 1e6
 THESIS_LAMBDA0 = 1.1
+
+
+def estimator_factory(build):
+    """`functools.cache` for the factory of a package estimator, whose arrays are built
+    eagerly even when it is first called inside a `jit` or `vmap` trace.
+
+    Without it, a first call under a trace (e.g. `run_ls` inside a jitted function) would
+    cache the model's arrays as that trace's tracers, and every later trace would fail with
+    an `UnexpectedTracerError`.
+
+    Example:
+        >>> factory = estimator_factory(lambda: 0.1 * jnp.eye(2))
+        >>> _ = jax.jit(lambda: factory().sum())()
+        >>> isinstance(factory(), jax.core.Tracer)
+        False
+    """
+
+    @functools.cache
+    @functools.wraps(build)
+    def factory():
+        with jax.ensure_compile_time_eval():
+            return build()
+
+    return factory
 
 
 class EstimatorRun(eqx.Module):

@@ -7,8 +7,6 @@ unobservable (no LS measurement depends on them: their variance stays at the pri
 the whole run), so their std is reported as NaN (`FilterEstimator.unobservable`).
 """
 
-import functools
-
 import jax.numpy as jnp
 
 from .._types import Array, Float, ScalarLike
@@ -20,12 +18,12 @@ from ..filters.models.linear_stochastic import (
     LinearStochasticModel,
 )
 from ..vehicle.plant import Trajectory
-from ._base import EstimatorRun, FilterEstimator
+from ._base import EstimatorRun, FilterEstimator, estimator_factory
 
 
 # A factory, not a module constant: building the model's arrays at import would start JAX's
 # backend, after which the CPU device count can no longer be set (`vke montecarlo --devices`).
-@functools.cache
+@estimator_factory
 def ls_estimator() -> FilterEstimator:
     """The registered "ls" estimator: the thesis' LS EKF (Q0 = 0.1 I, P0 = 1e6 I)."""
     return FilterEstimator(
@@ -53,7 +51,7 @@ def ls_tuned_model(force_q: float = LS_TUNED_FORCE_Q) -> LinearStochasticModel:
     return LinearStochasticModel(Q=jnp.diag(q))
 
 
-@functools.cache
+@estimator_factory
 def ls_tuned_estimator() -> FilterEstimator:
     """The registered "ls_tuned" estimator: the LS EKF with honest force covariances.
 

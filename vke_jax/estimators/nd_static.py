@@ -1,9 +1,7 @@
 """The ND EKF with static load transfer (the thesis' Chapter V future work): 4 states."""
 
-import functools
-
 from ..filters.models.nd_static import NDStaticModel
-from ._base import FilterEstimator
+from ._base import FilterEstimator, estimator_factory
 from .nonlinear_deterministic import DEFAULT_ND_OPTIONS, DEFAULT_ND_Q_LAMBDA
 
 DESCRIPTION = (
@@ -13,7 +11,7 @@ DESCRIPTION = (
 )
 
 
-@functools.cache
+@estimator_factory
 def nd_static_estimator() -> FilterEstimator:
     """The registered "nd_static" estimator (built on first use)."""
     return FilterEstimator(

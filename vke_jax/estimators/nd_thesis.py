@@ -1,9 +1,7 @@
 """The ND EKF exactly as the thesis' equations read: one plain update per sample, Q = 0,
 exact wheel-speed inputs, no state bounds (it diverges in most runs from P0 = 1e6)."""
 
-import functools
-
-from ._base import FilterEstimator
+from ._base import FilterEstimator, estimator_factory
 from .nonlinear_deterministic import THESIS_ND_OPTIONS, thesis_nd_model
 
 DESCRIPTION = (
@@ -12,7 +10,7 @@ DESCRIPTION = (
 )
 
 
-@functools.cache
+@estimator_factory
 def nd_thesis_estimator() -> FilterEstimator:
     """The registered "nd_thesis" estimator (built on first use)."""
     return FilterEstimator(

@@ -14,15 +14,13 @@ random walk `DEFAULT_ND_Q_LAMBDA`), accurate but with a covariance many times to
 thesis' discrete equivalent would be (`estimators.nd_thesis`).
 """
 
-import functools
-
 from .._types import Array, Float, ScalarLike
 from ..filters.continuous import ContinuousOptions
 from ..filters.ekf import FilterOptions
 from ..filters.models.nd_wheel_states import WHEEL_STATE_NAMES, NDWheelStateModel
 from ..filters.models.nonlinear_deterministic import NonlinearDeterministicModel
 from ..vehicle.plant import Trajectory
-from ._base import EstimatorRun, FilterEstimator
+from ._base import EstimatorRun, FilterEstimator, estimator_factory
 
 # The split start: the first 20 samples (20 ms at 1 kHz) assimilate each measurement as 12
 # re-linearised sub-updates whose information shares grow by 5x. And the physical bounds of
@@ -152,7 +150,7 @@ INPUTS_DESCRIPTION = (
 )
 
 
-@functools.cache
+@estimator_factory
 def nd_estimator() -> FilterEstimator:
     """The registered "nd" estimator: the robust default ND EKF (built on first use, so that
     importing the package does not start JAX's backend)."""
@@ -164,7 +162,7 @@ def nd_estimator() -> FilterEstimator:
     )  # fmt: skip
 
 
-@functools.cache
+@estimator_factory
 def nd_inputs_estimator() -> FilterEstimator:
     """The registered "nd_inputs" estimator: the ND EKF with wheel-speed inputs (the default
     before the wheel speeds became states)."""

@@ -18,6 +18,8 @@ Example:
 
 from collections.abc import Callable
 
+import jax
+
 from ._base import AbstractEstimator
 from .kinematic import KINEMATIC
 from .linear_stochastic import ls_estimator, ls_tuned_estimator
@@ -80,7 +82,9 @@ def get_estimator(name: str | AbstractEstimator) -> AbstractEstimator:
 def _resolve(name: str) -> AbstractEstimator:
     entry = _REGISTRY[name]
     if not isinstance(entry, AbstractEstimator):
-        entry = _REGISTRY[name] = entry()
+        # Built eagerly even on a first use inside a trace (no tracer kept in the registry).
+        with jax.ensure_compile_time_eval():
+            entry = _REGISTRY[name] = entry()
     return entry
 
 

@@ -14,6 +14,7 @@ setting, reproduced honestly; `vke tune` fixes it by gradient.
 """
 
 import jax.numpy as jnp
+import numpy as np
 
 from ..._checks import as_covariance, as_noise_density
 from ..._types import Array, Float, ScalarLike
@@ -101,23 +102,26 @@ class LinearStochasticModel(AbstractDesignModel):
 
     def propagate_covariance(self, A, P, G, h):
         # A = [[A_bb, A_bf], [0, N]]: the 5 body rows (b) depend on the state, the 12 force
-        # rows (f) are four triple integrators, N a shift within each chain, whatever the
-        # state. Phi_ff = I + N h + (N h)^2/2 is then a shift-and-add, Phi_fb = 0, and the
-        # products need no dense 17x17 matrix: ~5x fewer flops than the dense form.
+        # rows (f) are four triple integrators (N, a shift within each chain) whatever the
+        # state. So Phi_fb = 0 and Phi_ff = I + N h + (N h)^2/2 is known, and no product
+        # needs the dense 17x17 Phi: ~2x fewer flops than the dense form. (Dense products
+        # with the constant N, not shifts by reshaping: their derivatives are dots too,
+        # which keeps the gradient program as fast as the dense one.)
         k = _BODY
+        N, N2 = jnp.asarray(_CHAIN_SHIFT, A.dtype), jnp.asarray(_CHAIN_SHIFT_SQUARED, A.dtype)
         Ah_bb, Ah_bf = A[:k, :k] * h, A[:k, k:] * h
         Phi_bb = jnp.eye(k, dtype=A.dtype) + Ah_bb + 0.5 * Ah_bb @ Ah_bb
-        Phi_bf = Ah_bf + 0.5 * (Ah_bb @ Ah_bf + _shift_columns(Ah_bf) * h)
+        Phi_bf = Ah_bf + 0.5 * (Ah_bb @ Ah_bf + (Ah_bf @ N) * h)
+        Phi_ff = jnp.eye(N.shape[0], dtype=A.dtype) + N * h + N2 * (0.5 * h * h)
         M_b = Phi_bb @ P[:k] + Phi_bf @ P[k:]  # rows b of Phi P
-        M_f = _chains(P[k:], h)  # rows f of Phi P
+        M_f = Phi_ff @ P[k:]  # rows f of Phi P
         P_bb = M_b[:, :k] @ Phi_bb.T + M_b[:, k:] @ Phi_bf.T
-        P_bf = _chains(M_b[:, k:].T, h).T
-        P_ff = _chains(M_f[:, k:].T, h).T
-        AG = jnp.concatenate([A[:k] @ G, _shift_rows(G[k:])])
+        P_bf = M_b[:, k:] @ Phi_ff.T
+        P_ff = M_f[:, k:] @ Phi_ff.T
+        AG = jnp.concatenate([A[:k] @ G, N @ G[k:]])
         Qd = G * h + 0.5 * h * h * (AG + AG.T)
         P_next = jnp.block([[P_bb, P_bf], [P_bf.T, P_ff]]) + Qd
-        zeros = jnp.zeros((A.shape[0] - k, k), A.dtype)
-        Phi_ff = _chains(jnp.eye(A.shape[0] - k, dtype=A.dtype), h)
+        zeros = jnp.zeros((N.shape[0], k), A.dtype)
         return P_next, jnp.block([[Phi_bb, Phi_bf], [zeros, Phi_ff]])
 
     def measurement_noise(self):
@@ -149,24 +153,9 @@ class LinearStochasticModel(AbstractDesignModel):
 _BODY = 5  # vx, vy, r, omega_f, omega_r; then the four force chains (f, f', f'')
 
 
-def _chains(X, h):
-    """Phi_ff X for X (12, k) with the rows in chains of (f, f', f''): f + h f' + h^2/2 f'',
-    f' + h f'', f'' (I + N h + (N h)^2/2 of a triple integrator)."""
-    c = X.reshape(4, 3, *X.shape[1:])
-    f0, f1, f2 = c[:, 0], c[:, 1], c[:, 2]
-    return jnp.stack([f0 + h * f1 + (0.5 * (h * h)) * f2, f1 + h * f2, f2], 1).reshape(X.shape)
-
-
-def _shift_rows(X):
-    """N X for X (12, k): each chain's rows (f, f', f'') become (f', f'', 0)."""
-    c = X.reshape(4, 3, *X.shape[1:])
-    return jnp.concatenate([c[:, 1:], jnp.zeros_like(c[:, :1])], 1).reshape(X.shape)
-
-
-def _shift_columns(X):
-    """X N for X (k, 12): each chain's columns (f, f', f'') become (0, f, f')."""
-    c = X.reshape(X.shape[0], 4, 3)
-    return jnp.concatenate([jnp.zeros_like(c[:, :, :1]), c[:, :, :2]], 2).reshape(X.shape)
+# N of the force states: f' = f1, f1' = f2, f2' = w in each of the four chains.
+_CHAIN_SHIFT = np.kron(np.eye(4), np.eye(3, k=1))
+_CHAIN_SHIFT_SQUARED = _CHAIN_SHIFT @ _CHAIN_SHIFT
 
 
 def ls_initial_state(
