@@ -401,3 +401,9 @@ def test_structured_ls_propagation_equals_the_dense_one_on_a_full_run():
     b = predict_with_transition(model, x, P, us[1500], dt, substeps=3, structured=False)
     for p, q in zip(a, b, strict=True):
         np.testing.assert_allclose(p, q, rtol=1e-13, atol=1e-13 * float(jnp.max(jnp.abs(q))))
+
+    class Midpoint(LinearStochasticModel):
+        noise_discretisation = "midpoint"
+
+    # Only the Taylor Qd is written out; another discretisation takes the dense form.
+    assert Midpoint().propagate_covariance(jnp.eye(17), P, jnp.eye(17), dt) is None

@@ -107,6 +107,8 @@ class LinearStochasticModel(AbstractDesignModel):
         # needs the dense 17x17 Phi: ~2x fewer flops than the dense form. (Dense products
         # with the constant N, not shifts by reshaping: their derivatives are dots too,
         # which keeps the gradient program as fast as the dense one.)
+        if self.noise_discretisation != "taylor":
+            return None  # written for the Taylor Qd only: the dense form does the others
         k = _BODY
         N, N2 = jnp.asarray(_CHAIN_SHIFT, A.dtype), jnp.asarray(_CHAIN_SHIFT_SQUARED, A.dtype)
         Ah_bb, Ah_bf = A[:k, :k] * h, A[:k, k:] * h
