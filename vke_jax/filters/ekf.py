@@ -428,6 +428,8 @@ def _predict(model, x, P, u, dt, substeps, *, transition, structured=True):
                 AG = A @ G
                 Qd = G * h + 0.5 * h * h * (AG + AG.T)
             if input_noise is not None:
+                # Into Qd before the sum, as the dense form always did: the same rounding,
+                # so the results made with it stay bit for bit.
                 Qd = Qd + input_noise
             P_next = Phi @ P @ Phi.T + Qd
         else:
