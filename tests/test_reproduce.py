@@ -173,3 +173,32 @@ def test_offsets_are_checked_before_any_work():
         reproduce(offsets=(float("inf"),))
     with pytest.raises(ValueError, match=r"offset e = 30 in run 1 puts the filters' initial"):
         reproduce(offsets=(0.5, 30.0))
+
+
+def test_forward_runs_are_the_same_program_without_the_checkpoints():
+    """`reproduce` and the tuning's held-out runs trace the estimators `for_forward_runs`:
+    nothing differentiates them, so `jax.checkpoint` only cost tracing time. The lowered
+    program must be the same, op for op (hence the same numbers and cache entry)."""
+    from vke_jax.estimators._base import for_forward_runs
+    from vke_jax.vehicle.maneuvers import ThesisManeuver
+    from vke_jax.vehicle.params import BurckhardtParams, VehicleParams
+    from vke_jax.vehicle.plant import simulate
+    from vke_jax.workflows import reproduction
+
+    traj = simulate(VehicleParams(), BurckhardtParams(), ThesisManeuver(), rate=100.0,
+                    duration=0.3)  # fmt: skip
+    e, keys = jax.numpy.asarray([0.5]), jax.vmap(jax.random.key)(jax.numpy.arange(2))
+    checkpointed = tuple(get_estimator(n).at_interval(0.01) for n in ("kinematic", "ls"))
+    forward = tuple(for_forward_runs(est) for est in checkpointed)
+    assert checkpointed[1].options.checkpoint and not forward[1].options.checkpoint
+    assert forward[0] is checkpointed[0]  # no filter options: as it was
+
+    def program(estimators):
+        return reproduction._program.lower(traj, e, keys, estimators, None).as_text()
+
+    def jaxpr(est):
+        z = jax.numpy.zeros((traj.ts.shape[0], 5))
+        return str(jax.make_jaxpr(lambda z: est.run_record(traj, z, 0.5).estimate)(z))
+
+    assert program(forward) == program(checkpointed)
+    assert "remat" in jaxpr(checkpointed[1]) and "remat" not in jaxpr(forward[1])  # jax.checkpoint

@@ -253,6 +253,26 @@ class AbstractEstimator(eqx.Module):
         return dataclasses.replace(self, **changes)
 
 
+def for_forward_runs(est: AbstractEstimator) -> AbstractEstimator:
+    """`est` with its filter's scan step not checkpointed (`FilterOptions(checkpoint=False)`).
+
+    For programs that nothing differentiates (the reproduction, the Monte Carlo): there
+    `jax.checkpoint` computes the same numbers (bit for bit) but costs tracing time, since
+    every `vmap` level batches the checkpointed step once more (3 of the default
+    reproduction's 9 s of tracing on the 2-core box). An estimator without filter options,
+    or already without checkpointing, is returned as it is.
+
+    Example:
+        >>> from vke_jax import get_estimator
+        >>> for_forward_runs(get_estimator("ls")).options.checkpoint
+        False
+    """
+    options = getattr(est, "options", None)
+    if isinstance(options, FilterOptions) and options.checkpoint:
+        return est.replace(options=dataclasses.replace(options, checkpoint=False))
+    return est
+
+
 def _column(values, names, name, T):
     return values[:, names.index(name)] if name in names else jnp.full((T,), jnp.nan)
 

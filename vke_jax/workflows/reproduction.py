@@ -20,6 +20,7 @@ import numpy as np
 from .._constants import ESTIMATE_NAMES, WINDOW
 from .._types import Array, Float
 from ..estimators import AbstractEstimator, get_estimators, truth_of
+from ..estimators._base import for_forward_runs
 from ..evaluation import consistency
 from ..evaluation.metrics import rmse, stats_over_runs, window_mask
 from ..filters.continuous import ContinuousOptions, ContinuousStats, solve_failures, summarize_stats
@@ -197,7 +198,8 @@ def reproduce(
 
     say(f"compiling and running {len(offsets)} offsets x {seeds} seeds x "
         f"{len(estimators)} estimators, {mode} mode (one program)")  # fmt: skip
-    out = jax.block_until_ready(_program(traj, e, keys, estimators, continuous))
+    forward = tuple(for_forward_runs(est) for est in estimators)  # nothing differentiates
+    out = jax.block_until_ready(_program(traj, e, keys, forward, continuous))
     return Reproduction(traj=traj, offsets=e, seeds=jnp.arange(seeds), estimators=estimators,
                         runs=out, mode=mode)  # fmt: skip
 

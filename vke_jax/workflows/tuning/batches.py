@@ -11,6 +11,7 @@ import numpy as np
 from ..._constants import ESTIMATE_NAMES, WINDOW
 from ..._types import Array, Float
 from ...estimators import AbstractEstimator, get_estimator, truth_of
+from ...estimators._base import for_forward_runs
 from ...evaluation.metrics import rmse, window_mask
 from ...vehicle.maneuvers import AbstractManeuver, ThesisManeuver
 from ...vehicle.params import BurckhardtParams, VehicleParams
@@ -120,7 +121,7 @@ def held_out_runs(
         [m/s, rad/s, N] and (S, T) the lambda estimates (NaN without lambda).
     """
     est = get_estimator(estimator).replace(model=float_leaves_as_arrays(model))
-    return _held_out(est, tuple(window), batch.traj, batch.z, batch.e)
+    return _held_out(for_forward_runs(est), tuple(window), batch.traj, batch.z, batch.e)
 
 
 @eqx.filter_jit
