@@ -23,6 +23,7 @@ from jax.sharding import PartitionSpec as P
 
 from ..._constants import ESTIMATE_NAMES
 from ...estimators import AbstractEstimator, FilterEstimator, truth_of
+from ...estimators._base import for_forward_runs
 from ...evaluation import consistency
 from ...evaluation.metrics import rmse, window_mask
 from ...vehicle.plant import initial_state, sample_times, simulate
@@ -93,17 +94,18 @@ class ChunkOutput(NamedTuple):
 def program_estimators(estimators: tuple[AbstractEstimator, ...]) -> tuple:
     """The estimators as the program runs them.
 
-    Filter estimators get full covariances (for the NEES) and no checkpointing: nothing is
-    differentiated here, and without it the program compiles ~10% and runs ~30% faster.
+    Filter estimators get full covariances (for the NEES), and no estimator's step is
+    checkpointed (`for_forward_runs`, the smoothed estimators' included): nothing is
+    differentiated here, where a checkpoint only costs tracing time.
     The design models' float leaves (arrays and Python floats) become float64 NumPy arrays,
     which fold into the executable as constants; integer and boolean leaves (iteration
     counts, switches) stay as they are, for the Python code that reads them.
     """
     out = []
     for est in estimators:
+        est = for_forward_runs(est)
         if isinstance(est, FilterEstimator):
-            options = dataclasses.replace(est.options, full_covariance=True, checkpoint=False)
-            est = est.replace(options=options)
+            est = est.replace(options=dataclasses.replace(est.options, full_covariance=True))
         if est.model is not None:
             est = est.replace(model=jax.tree.map(_as_float, est.model))
         out.append(est)
