@@ -45,8 +45,7 @@ def main() -> None:
     import jax.numpy as jnp
 
     from vke_jax.compilation_cache import enable_compilation_cache
-    from vke_jax.estimators import get_estimators
-    from vke_jax.estimators._base import for_forward_runs
+    from vke_jax.estimators import for_forward_runs, get_estimators
     from vke_jax.vehicle.maneuvers import ThesisManeuver
     from vke_jax.vehicle.params import BurckhardtParams, VehicleParams
     from vke_jax.vehicle.plant import simulate

@@ -179,7 +179,7 @@ def test_forward_runs_are_the_same_program_without_the_checkpoints():
     """`reproduce` and the tuning's held-out runs trace the estimators `for_forward_runs`:
     nothing differentiates them, so `jax.checkpoint` only cost tracing time. The lowered
     program must be the same, op for op (hence the same numbers and cache entry)."""
-    from vke_jax.estimators._base import for_forward_runs
+    from vke_jax.estimators import for_forward_runs
     from vke_jax.vehicle.maneuvers import ThesisManeuver
     from vke_jax.vehicle.params import BurckhardtParams, VehicleParams
     from vke_jax.vehicle.plant import simulate

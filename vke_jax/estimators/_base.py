@@ -258,8 +258,8 @@ def for_forward_runs(est: AbstractEstimator) -> AbstractEstimator:
 
     For programs that nothing differentiates (the reproduction, the Monte Carlo): there
     `jax.checkpoint` computes the same numbers (bit for bit) but costs tracing time, since
-    every `vmap` level batches the checkpointed step once more (3 of the default
-    reproduction's 9 s of tracing on the 2-core box). An estimator without filter options,
+    every `vmap` level batches the checkpointed step once more (about 2.3 of the default
+    reproduction's 8 s of tracing on the 2-core box). An estimator without filter options,
     or already without checkpointing, is returned as it is.
 
     Example:

@@ -19,8 +19,7 @@ import numpy as np
 
 from .._constants import ESTIMATE_NAMES, WINDOW
 from .._types import Array, Float
-from ..estimators import AbstractEstimator, get_estimators, truth_of
-from ..estimators._base import for_forward_runs
+from ..estimators import AbstractEstimator, for_forward_runs, get_estimators, truth_of
 from ..evaluation import consistency
 from ..evaluation.metrics import rmse, stats_over_runs, window_mask
 from ..filters.continuous import ContinuousOptions, ContinuousStats, solve_failures, summarize_stats

@@ -22,8 +22,7 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from ..._constants import ESTIMATE_NAMES
-from ...estimators import AbstractEstimator, FilterEstimator, truth_of
-from ...estimators._base import for_forward_runs
+from ...estimators import AbstractEstimator, FilterEstimator, for_forward_runs, truth_of
 from ...evaluation import consistency
 from ...evaluation.metrics import rmse, window_mask
 from ...vehicle.plant import initial_state, sample_times, simulate

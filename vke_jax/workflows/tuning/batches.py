@@ -10,8 +10,7 @@ import numpy as np
 
 from ..._constants import ESTIMATE_NAMES, WINDOW
 from ..._types import Array, Float
-from ...estimators import AbstractEstimator, get_estimator, truth_of
-from ...estimators._base import for_forward_runs
+from ...estimators import AbstractEstimator, for_forward_runs, get_estimator, truth_of
 from ...evaluation.metrics import rmse, window_mask
 from ...vehicle.maneuvers import AbstractManeuver, ThesisManeuver
 from ...vehicle.params import BurckhardtParams, VehicleParams
