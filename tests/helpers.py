@@ -1,5 +1,8 @@
 """Shared test helpers. `tree_allclose` is the one place that owns comparison tolerances."""
 
+import contextlib
+import logging
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -68,3 +71,33 @@ def read_csv_table(path) -> tuple[list[str], np.ndarray]:
     with open(path, newline="") as handle:
         rows = list(csv.reader(handle))
     return rows[0], np.array([[float(v) if v else np.nan for v in r] for r in rows[1:]])
+
+
+@contextlib.contextmanager
+def programs_compiled(name):
+    """Collects the names of the programs JAX traces and compiles (`jax.log_compiles`)."""
+    names = []
+
+    class Listen(logging.Handler):
+        def emit(self, record):
+            text = record.getMessage()
+            if text.startswith(f"Compiling jit({name})"):
+                names.append(text)
+
+    log = logging.getLogger("jax._src.interpreters.pxla")
+    handler = Listen()
+    log.addHandler(handler)
+    try:
+        with jax.log_compiles():
+            yield names
+    finally:
+        log.removeHandler(handler)
+
+
+def small_log(rows):
+    """A log of `rows` samples at 100 Hz: {column: (rows,) array}, SI units."""
+    t = 0.01 * np.arange(rows)
+    wave = np.sin(t)
+    return {"t": t, "delta": 0.02 * wave, "omega_f": np.full(rows, 75.0),
+            "omega_r": np.full(rows, 75.5), "r": 0.05 * wave, "ax": np.full(rows, -0.1),
+            "ay": 1.2 * wave, "Tb": np.full(rows, 100.0)}  # fmt: skip

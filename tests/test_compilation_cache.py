@@ -14,11 +14,12 @@ def test_a_new_process_writes_its_compiled_program_to_the_cache(tmp_path):
     code = (
         "import jax, jax.numpy as jnp, vke_jax\n"
         f"print(vke_jax.enable_compilation_cache({str(cache)!r}, min_compile_time_s=0.0))\n"
+        "print(vke_jax.exported_programs.directory())\n"
         "jax.jit(lambda x: jnp.sin(x) * 2.0)(jnp.ones(3)).block_until_ready()\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120, check=True)  # fmt: skip
-    assert out.stdout.strip() == str(cache)
+    assert out.stdout.split() == [str(cache), str(cache / "traced")]  # traced programs beside
     assert any(cache.iterdir()), "no cache entry written"
 
 

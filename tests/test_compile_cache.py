@@ -8,9 +8,7 @@ that the host turns into the same error after the run. The log runner compiles o
 program for logs of every length, and the continuous-time filter calls no host function.
 """
 
-import contextlib
 import json
-import logging
 import os
 import subprocess
 import sys
@@ -20,8 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import ScalarModel
+from helpers import ScalarModel, programs_compiled, small_log
 
+from vke_jax import exported_programs
 from vke_jax.cli import build_parser
 from vke_jax.compilation_cache import CACHE_ENV, NO_CACHE_ENV, cli_compilation_cache
 from vke_jax.filters.continuous import ContinuousSolveError, check_solves, run_continuous_filter
@@ -70,12 +69,14 @@ def test_a_second_run_loads_the_pipeline_from_the_cache(tmp_path):
 
 def test_the_cli_cache_can_be_turned_off(monkeypatch, tmp_path):
     before = jax.config.jax_compilation_cache_dir
+    traced_before = exported_programs.directory()
     monkeypatch.setenv(CACHE_ENV, str(tmp_path / "never"))
     monkeypatch.delenv(NO_CACHE_ENV, raising=False)
     assert cli_compilation_cache(disabled=True) is None  # --no-compile-cache
     monkeypatch.setenv(NO_CACHE_ENV, "1")
     assert cli_compilation_cache() is None
     assert jax.config.jax_compilation_cache_dir == before
+    assert exported_programs.directory() == traced_before  # nor the traced programs
     assert not (tmp_path / "never").exists()
     for command in (["montecarlo"], ["simulate", "--out", str(tmp_path)]):
         assert build_parser().parse_args([*command, "--no-compile-cache"]).no_compile_cache
@@ -101,44 +102,15 @@ def test_a_failed_plant_solve_is_a_flag_raised_on_the_host():
     assert "callback" not in compiled.as_text()
 
 
-@contextlib.contextmanager
-def _programs_compiled(name):
-    """Collects the names of the programs JAX traces and compiles (`jax.log_compiles`)."""
-    names = []
-
-    class Listen(logging.Handler):
-        def emit(self, record):
-            text = record.getMessage()
-            if text.startswith(f"Compiling jit({name})"):
-                names.append(text)
-
-    log = logging.getLogger("jax._src.interpreters.pxla")
-    handler = Listen()
-    log.addHandler(handler)
-    try:
-        with jax.log_compiles():
-            yield names
-    finally:
-        log.removeHandler(handler)
-
-
-def _log(rows):
-    t = 0.01 * np.arange(rows)
-    wave = np.sin(t)
-    return {"t": t, "delta": 0.02 * wave, "omega_f": np.full(rows, 75.0),
-            "omega_r": np.full(rows, 75.5), "r": 0.05 * wave, "ax": np.full(rows, -0.1),
-            "ay": 1.2 * wave, "Tb": np.full(rows, 100.0)}  # fmt: skip
-
-
 def test_logs_of_any_length_run_one_compiled_filter_program():
     # Every log runs in pieces of `PIECE` samples (the last one padded), so a second log of
     # another length, longer than a piece, reuses the program (and, in a new process, the
     # persistent cache's entry of it).
-    with _programs_compiled("_run_chunk") as compiled:
-        short = logs.estimate(_log(30), estimator="ls")
-    with _programs_compiled("_run_chunk") as again:
-        whole = logs.estimate(_log(logs.PIECE + 300), estimator="ls")
-        blocks = logs.estimate(_log(logs.PIECE + 300), estimator="ls", chunk_size=700)
+    with programs_compiled("_run_chunk") as compiled:
+        short = logs.estimate(small_log(30), estimator="ls")
+    with programs_compiled("_run_chunk") as again:
+        whole = logs.estimate(small_log(logs.PIECE + 300), estimator="ls")
+        blocks = logs.estimate(small_log(logs.PIECE + 300), estimator="ls", chunk_size=700)
     assert len(compiled) <= 1 and again == [], (compiled, again)
     assert short.table.shape[0] == 30 and np.isfinite(short.column("vx")).all()
     # Pieces and blocks carry the filter state exactly: the numbers do not depend on them.

@@ -97,7 +97,7 @@ def test_deterministic_and_not_recompiled(small, caplog):
         jax.jit(lambda x: x + 1.0)(1.0)  # a fresh function: proves compiles are captured
     messages = [r.getMessage() for r in caplog.records if "Compiling" in r.getMessage()]
     assert any("<lambda>" in m for m in messages), messages
-    assert not [m for m in messages if "_program" in m], messages
+    assert not [m for m in messages if "_estimate_grid" in m], messages
     for field in ("estimate", "std", "lam", "diverged"):
         for name in THESIS_ESTIMATORS:
             a, b = np.asarray(getattr(small, field)[name]), np.asarray(getattr(again, field)[name])

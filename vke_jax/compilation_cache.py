@@ -2,9 +2,11 @@
 
 Compiling the filters dominates a short run on a CPU (the ND gradient program takes one to
 two minutes on 2 cores); JAX can keep compiled executables on disk and load them in a new
-process. Tracing and lowering are not cached (tens of seconds for the ND gradient), and
+process. JAX does not keep the tracing and lowering (tens of seconds for the ND gradient), and
 programs with host callbacks are never written: the package's compiled pipelines have none
-(failures come back as result flags that the host checks after the run).
+(failures come back as result flags that the host checks after the run). The package's
+largest programs also keep their traced form beside it (`exported_programs`), so a later
+process skips tracing them as well.
 
 The CLI (`cli_compilation_cache`) uses `default_cache_dir()` unless `--no-compile-cache`
 is given or `VKE_JAX_NO_CACHE=1` is set; in Python, call `enable_compilation_cache()`.
@@ -16,6 +18,8 @@ import re
 import warnings
 
 import jax
+
+from . import exported_programs
 
 CACHE_ENV = "VKE_JAX_CACHE_DIR"
 NO_CACHE_ENV = "VKE_JAX_NO_CACHE"
@@ -29,7 +33,9 @@ def default_cache_dir() -> str:
     return os.path.join(base, "vke_jax", "xla")
 
 
-def enable_compilation_cache(directory: str | None = None, min_compile_time_s: float = 0.0) -> str:
+def enable_compilation_cache(
+    directory: str | None = None, min_compile_time_s: float = 0.0, *, keep_traced: bool = True
+) -> str:
     """Store compiled XLA programs in `directory` and reuse them in later processes.
 
     Args:
@@ -39,6 +45,9 @@ def enable_compilation_cache(directory: str | None = None, min_compile_time_s: f
             but a warm `vke reproduce` then still compiles about 110 small eager
             operations at ~30 ms each. Loading them from the cache is cheaper: 12.7 s
             instead of 15.3 s on the 2-core box, for 1.3 MB of cache.
+        keep_traced: also keep the package's large programs traced and lowered, in
+            `directory/traced` (`vke_jax.exported_programs`), so a later process skips
+            their tracing too (the thesis reproduction's program: 5-8 s).
 
     Returns:
         The cache directory.
@@ -53,6 +62,7 @@ def enable_compilation_cache(directory: str | None = None, min_compile_time_s: f
     jax.config.update("jax_compilation_cache_dir", directory)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    exported_programs.set_directory(os.path.join(directory, "traced") if keep_traced else None)
     return directory
 
 

@@ -31,6 +31,8 @@ FORCE_NAMES = ("Fxf", "Fyf", "Fxr", "Fyr")
 # Below this longitudinal speed the slips (divided by the contact speed) are ill-conditioned
 # and the thesis' model is not meant to be used: the car is essentially stopped.
 MIN_SPEED = 1.0
+DEFAULT_TOLERANCE = 1e-8  # `simulate`'s rtol and atol
+DEFAULT_MAX_STEPS = 16384
 SPEED_MESSAGE = f"vx0 must be >= MIN_SPEED = {MIN_SPEED} m/s."
 
 
@@ -207,10 +209,10 @@ def simulate(
     rate: RealLike = 1000.0,
     duration: RealLike = 3.0,
     ts: Float[ArrayLike, " T"] | None = None,
-    rtol: ScalarLike = 1e-8,
-    atol: ScalarLike = 1e-8,
+    rtol: ScalarLike = DEFAULT_TOLERANCE,
+    atol: ScalarLike = DEFAULT_TOLERANCE,
     solver: diffrax.AbstractAdaptiveSolver | None = None,
-    max_steps: int = 16384,
+    max_steps: int = DEFAULT_MAX_STEPS,
     record_steps: bool = True,
     throw: bool = True,
 ) -> Trajectory:
@@ -267,29 +269,89 @@ def simulate(
     if throw and not eager:
         x0 = eqx.error_if(x0, x0[0] < MIN_SPEED, SPEED_MESSAGE)
 
+    raises = throw and not eager  # diffrax's own throw, under the caller's trace
+    sol = plant_solution(vehicle, tire, maneuver, x0, ts, rtol=rtol, atol=atol, solver=solver,
+                         max_steps=max_steps, record_steps=record_steps, throw=raises)  # fmt: skip
+    return trajectory_of(sol, vehicle, tire, maneuver, x0, ts, record_steps=record_steps,
+                         raise_on_failure=throw and eager, flag_low_speed=not throw)  # fmt: skip
+
+
+def plant_solution(
+    vehicle: VehicleParams,
+    tire: TireParams,
+    maneuver: AbstractManeuver,
+    x0: Float[Array, " 9"],
+    ts: Float[Array, " T"],
+    *,
+    rtol: ScalarLike = DEFAULT_TOLERANCE,
+    atol: ScalarLike = DEFAULT_TOLERANCE,
+    solver: diffrax.AbstractAdaptiveSolver | None = None,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    record_steps: bool = True,
+    throw: bool = False,
+) -> diffrax.Solution:
+    """The plant's diffrax solve alone, unchecked: `simulate` without its checks and outputs.
+
+    A caller that compiles the solve as its own program (`reproduce` keeps it on disk) and
+    computes the outputs eagerly with `trajectory_of` gets `simulate`'s numbers bit for bit:
+    the outputs, fused into the solve's program, would differ in the last digits.
+
+    Args:
+        vehicle, tire, maneuver, rtol, atol, max_steps, record_steps: as in `simulate`.
+        x0: (9,) initial state. ts: (T,) sample times [s] (checked by the caller).
+        solver: a diffrax adaptive solver (default `Tsit5`).
+        throw: diffrax's `throw` (a host callback); False flags a failure in `sol.result`.
+
+    Returns:
+        diffrax's `Solution`: `ys[0]` the (T, 9) states at `ts`.
+    """
     solver = diffrax.Tsit5() if solver is None else solver
     jumps = jnp.asarray(maneuver.jump_times(), float)
     # diffrax's ClipStepSizeController indexes out of bounds with an empty jump_ts.
     controller = diffrax.ClipStepSizeController(
         diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=jumps if jumps.size else None
     )
-    args = (vehicle, tire, maneuver)
-    raises = throw and not eager  # diffrax's own throw, under the caller's trace
-    with contextlib.nullcontext() if raises else no_host_callbacks():
-        sol = diffrax.diffeqsolve(
+    with contextlib.nullcontext() if throw else no_host_callbacks():
+        return diffrax.diffeqsolve(
             diffrax.ODETerm(plant_vector_field),
             solver,
             t0=ts[0],
             t1=ts[-1],
             dt0=None,
             y0=x0,
-            args=args,
+            args=(vehicle, tire, maneuver),
             saveat=save_at(ts, record_steps=record_steps),
             stepsize_controller=controller,
             max_steps=max_steps,
-            throw=raises,
+            throw=throw,
         )
-    if throw and eager and sol.result != diffrax.RESULTS.successful:
+
+
+def trajectory_of(
+    sol: diffrax.Solution,
+    vehicle: VehicleParams,
+    tire: TireParams,
+    maneuver: AbstractManeuver,
+    x0: Float[Array, " 9"],
+    ts: Float[Array, " T"],
+    *,
+    record_steps: bool = True,
+    raise_on_failure: bool = True,
+    flag_low_speed: bool = False,
+) -> Trajectory:
+    """The `Trajectory` of a `plant_solution`: the states and the plant's outputs at `ts`.
+
+    Args:
+        sol: `plant_solution(vehicle, tire, maneuver, x0, ts, record_steps=...)`.
+        vehicle, tire, maneuver, x0, ts, record_steps: the solve's arguments.
+        raise_on_failure: raise `RuntimeError` (diffrax's message) when the solve failed;
+            needs a concrete `sol`.
+        flag_low_speed: also flag `stats.success` False where x0's vx < `MIN_SPEED`.
+
+    Returns:
+        A `Trajectory` of T samples.
+    """
+    if raise_on_failure and sol.result != diffrax.RESULTS.successful:
         raise RuntimeError(failure_message(sol.result._value))
     states = sol.ys[0]
     inputs = jax.vmap(maneuver.inputs)(ts)
@@ -305,7 +367,7 @@ def simulate(
         num_rejected=solved.num_rejected,
         min_step=solved.min_step,
         mean_step=solved.mean_step,
-        success=solved.success if throw else solved.success & (x0[0] >= MIN_SPEED),
+        success=solved.success & (x0[0] >= MIN_SPEED) if flag_low_speed else solved.success,
         result=solved.result,
     )
     return Trajectory(

@@ -75,6 +75,7 @@ from .._constants import ESTIMATE_NAMES
 from ..estimators import AbstractEstimator, FilterEstimator, estimator_names, get_estimator
 from ..estimators.smoothed import SmoothedEstimator
 from ..evaluation.diagnostics import FitMonitor, FitReport, default_fit_margin, divergence_reason
+from ..exported_programs import persistent_program
 from ..filters.ekf import FilterOptions, _run_steps, init_state, model_bounds, run_steps
 from ..filters.smoother import FilterMoments
 from ..io.files import atomic_open
@@ -320,7 +321,6 @@ def _start(est: AbstractEstimator, first, x0, P0, start):
     return x0, P0
 
 
-@eqx.filter_jit
 def _run_chunk(est, state, ts, us, zs, valid, moments=False):
     if moments:  # the smoother's forward pass: the same filter, and its moments (packed)
         full = dataclasses.replace(est.options, full_covariance=True)
@@ -338,6 +338,11 @@ def _run_chunk(est, state, ts, us, zs, valid, moments=False):
     if moments:
         return state, run.estimate, run.std, run.lam, run.lam_std, fit, packed
     return state, run.estimate, run.std, run.lam, run.lam_std, fit
+
+
+# Its traced program is kept with the persistent cache (`persistent_program`): a later
+# `vke estimate` of the same filter configuration skips tracing it.
+_chunk_program = persistent_program(_run_chunk)
 
 
 def _checked_data(cols):
@@ -452,11 +457,11 @@ class _Runner:
             piece = self._piece(t, us, zs, a, min(a + self.length, n))
             before = self.state
             if self.store is None:
-                self.state, estimate, std, lam, lam_std, (nu, nis) = _run_chunk(
+                self.state, estimate, std, lam, lam_std, (nu, nis) = _chunk_program(
                     self.est, before, *piece
                 )
             else:
-                self.state, estimate, std, lam, lam_std, (nu, nis), moments = _run_chunk(
+                self.state, estimate, std, lam, lam_std, (nu, nis), moments = _chunk_program(
                     self.est, before, *piece, moments=True
                 )
                 self.store.append(moments, min(self.length, n - a))
@@ -490,7 +495,7 @@ class _Runner:
             # The state just before the diverged sample (the same compiled program, the
             # later samples marked invalid), then that sample's step checked part by part.
             a, before, (ts, us_p, zs_p, _), _ = pieces[i // self.length]
-            last_good, *_ = _run_chunk(self.est, before, ts, us_p, zs_p,
+            last_good, *_ = _chunk_program(self.est, before, ts, us_p, zs_p,
                                        np.arange(self.length) < i - a)  # fmt: skip
             self.diverged_reason = divergence_reason(
                 self.est.model, last_good, t[i], us[i], zs[i], options=self.est.options

@@ -1,15 +1,17 @@
-"""The thesis reproduction: every estimator, every offset, many noise seeds, one program.
+"""The thesis reproduction: every estimator, every offset, many noise seeds.
 
 The plant does not depend on the offset or the seed, so it is simulated once; the sensor
-noise (one key per seed) and the filters are `vmap`ped over seeds and offsets inside one
-`jit`.
+noise (one key per seed) and each estimator's filter are `vmap`ped over seeds and offsets
+inside one `jit` per estimator, and the estimators' programs run side by side on threads.
 
 Two integration modes of the same design models: "continuous-discrete" (the package
 default, `run_filter`) and "continuous" (the thesis' Kalman-Bucy form,
 `filters.continuous`), which also returns each solve's step statistics (Table 3).
 """
 
+import os
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import equinox as eqx
@@ -22,10 +24,17 @@ from .._types import Array, Float
 from ..estimators import AbstractEstimator, for_forward_runs, get_estimators, truth_of
 from ..evaluation import consistency
 from ..evaluation.metrics import rmse, stats_over_runs, window_mask
+from ..exported_programs import persistent_program
 from ..filters.continuous import ContinuousOptions, ContinuousStats, solve_failures, summarize_stats
 from ..vehicle.maneuvers import ThesisManeuver
 from ..vehicle.params import BurckhardtParams, VehicleParams
-from ..vehicle.plant import Trajectory, simulate
+from ..vehicle.plant import (
+    Trajectory,
+    initial_state,
+    plant_solution,
+    sample_times,
+    trajectory_of,
+)
 from ..vehicle.sensors import sample_sensors
 from ..vehicle.tire import TireParams
 from .montecarlo.batch import check_offsets_seeds, check_speeds
@@ -121,13 +130,37 @@ def _estimate_all(traj, e, key, estimators, continuous):
 
 # Module-level, with the estimators as arguments: a second `reproduce` of the same sizes
 # reuses the compiled program (a jit of a closure made inside `reproduce` recompiled on
-# every call).
-@eqx.filter_jit
-def _program(traj, e, keys, estimators, continuous):
+# every call), and a later process its traced program (`persistent_program`).
+def _estimate_grid(traj, e, keys, estimators, continuous):
     per_seed = jax.vmap(_estimate_all, in_axes=(None, None, 0, None, None))
     return jax.vmap(per_seed, in_axes=(None, 0, None, None, None))(
         traj, e, keys, estimators, continuous
     )
+
+
+_program = persistent_program(_estimate_grid)
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _thesis_solution(vehicle, tire, x0, ts):
+    return plant_solution(vehicle, tire, ThesisManeuver(), x0, ts)
+
+
+# `simulate` of the thesis manoeuvre: the solve one program a later process loads instead of
+# tracing diffrax again, the outputs eager as in `simulate` (the same numbers).
+_solution_program = persistent_program(_thesis_solution)
+
+
+def _thesis_trajectory(vehicle, tire, ts):
+    x0 = initial_state(THESIS_VX0, vehicle)
+    sol = _solution_program(vehicle, tire, x0, ts)
+    return trajectory_of(sol, vehicle, tire, ThesisManeuver(), x0, ts)
 
 
 def reproduce(
@@ -190,15 +223,23 @@ def reproduce(
     say(f"simulating the thesis manoeuvre ({duration} s at {rate} Hz)")
     tire = BurckhardtParams() if tire is None else tire
     vehicle = VehicleParams() if vehicle is None else vehicle
-    traj = simulate(vehicle, tire, ThesisManeuver(), rate=rate,
-                    duration=duration)  # fmt: skip
+    traj = _thesis_trajectory(vehicle, tire, sample_times(rate, duration))
     e = jnp.asarray(offsets, float)
     keys = jax.vmap(jax.random.key)(jnp.arange(seeds))
 
     say(f"compiling and running {len(offsets)} offsets x {seeds} seeds x "
-        f"{len(estimators)} estimators, {mode} mode (one program)")  # fmt: skip
+        f"{len(estimators)} estimators, {mode} mode (one program per estimator)")  # fmt: skip
     forward = tuple(for_forward_runs(est) for est in estimators)  # nothing differentiates
-    out = jax.block_until_ready(_program(traj, e, keys, forward, continuous))
+
+    # One program per estimator, on as many threads as there are cores: one program keeps
+    # ~1.3 of 2 cores busy, and while one thread compiles (XLA frees the GIL) another
+    # traces. Each estimator's numbers are those of one program of them all, bit for bit
+    # (the estimators share no operation but the sensor noise, drawn the same way in each).
+    def run(est):
+        return jax.block_until_ready(_program(traj, e, keys, (est,), continuous))
+
+    with ThreadPoolExecutor(max_workers=min(len(forward), _cores())) as pool:
+        out = {name: runs for one in pool.map(run, forward) for name, runs in one.items()}
     return Reproduction(traj=traj, offsets=e, seeds=jnp.arange(seeds), estimators=estimators,
                         runs=out, mode=mode)  # fmt: skip
 
