@@ -58,8 +58,9 @@ def main() -> None:
 
     from vke_jax.compilation_cache import enable_compilation_cache
     from vke_jax.estimators import for_forward_runs, get_estimators
+    from vke_jax.vehicle.maneuvers import ThesisManeuver
     from vke_jax.vehicle.params import BurckhardtParams, VehicleParams
-    from vke_jax.vehicle.plant import sample_times
+    from vke_jax.vehicle.plant import simulate
     from vke_jax.workflows import reproduction as rp
     from vke_jax.workflows.report import summary_dict
 
@@ -68,9 +69,9 @@ def main() -> None:
     stages = {"import": IMPORT_S}
 
     t = time.perf_counter()
-    # As `reproduce` simulates: the solve a kept program where the cache is on.
-    traj = jax.block_until_ready(rp._thesis_trajectory(VehicleParams(), BurckhardtParams(),
-                                                       sample_times(1000.0, 3.0)))  # fmt: skip
+    # The solve is kept traced on disk where the cache is on (`simulate`, called eagerly).
+    traj = jax.block_until_ready(simulate(VehicleParams(), BurckhardtParams(), ThesisManeuver(),
+                                          rate=1000.0, duration=3.0))  # fmt: skip
     stages["plant"] = time.perf_counter() - t
     estimators = tuple(est.at_interval(1e-3) for est in get_estimators(rp.THESIS_ESTIMATORS))
     forward = tuple(for_forward_runs(est) for est in estimators)

@@ -12,6 +12,7 @@ from helpers import programs_compiled, small_log
 from vke_jax import exported_programs
 from vke_jax.estimators import for_forward_runs, get_estimator
 from vke_jax.exported_programs import PersistentProgram, program_key
+from vke_jax.vehicle import plant
 from vke_jax.workflows import logs, reproduction
 from vke_jax.workflows.reproduction import reproduce
 
@@ -32,8 +33,7 @@ def _fresh_programs(monkeypatch):
     memory), and a count of the traces of the estimators and of the plant's solve."""
     traced = {"estimators": 0, "plant": 0}
     monkeypatch.setattr(reproduction, "_program", PersistentProgram(reproduction._estimate_grid))
-    monkeypatch.setattr(reproduction, "_solution_program",
-                        PersistentProgram(reproduction._thesis_solution))  # fmt: skip
+    monkeypatch.setattr(plant, "_kept_solution", PersistentProgram(plant.plant_solution))
 
     def counted(name, fn):
         def call(*args, **kwargs):
@@ -42,10 +42,11 @@ def _fresh_programs(monkeypatch):
 
         return call
 
+    # Called while tracing only: once per trace of the estimators, a few times (diffrax's
+    # own traces) per trace of the plant's solve.
     monkeypatch.setattr(reproduction, "sample_sensors",
                         counted("estimators", reproduction.sample_sensors))  # fmt: skip
-    monkeypatch.setattr(reproduction, "plant_solution",
-                        counted("plant", reproduction.plant_solution))  # fmt: skip
+    monkeypatch.setattr(plant, "plant_vector_field", counted("plant", plant.plant_vector_field))
     return traced
 
 
@@ -61,10 +62,10 @@ def test_a_later_process_loads_the_reproduction_instead_of_tracing_it(kept_in, m
     exported_programs.set_directory(kept_in)
     traced = _fresh_programs(monkeypatch)
     first = reproduce(**TINY)
-    assert traced == {"estimators": 1, "plant": 1}
+    assert traced["estimators"] == 1 and traced["plant"] > 0
     assert reproduction._program.stats["traced"] == 1
     files = sorted(p.name for p in kept_in.iterdir())
-    assert [f.split("-")[0] for f in files] == ["_estimate_grid", "_thesis_solution"], files
+    assert [f.split("-")[0] for f in files] == ["_estimate_grid", "plant_solution"], files
 
     traced = _fresh_programs(monkeypatch)  # a new process: only the files
     second = reproduce(**TINY)
@@ -80,7 +81,7 @@ def test_a_later_process_loads_the_reproduction_instead_of_tracing_it(kept_in, m
         path.write_bytes(b"not a program")
     traced = _fresh_programs(monkeypatch)
     assert _same(reproduce(**TINY), plain)
-    assert traced == {"estimators": 1, "plant": 1}
+    assert traced["estimators"] == 1 and traced["plant"] > 0
     assert sorted(p.name for p in kept_in.iterdir()) == files  # no temporary file left
     assert all(reproduction._program._load(path) is not None for path in kept_in.iterdir())
 
@@ -100,7 +101,9 @@ def test_the_key_covers_shapes_and_static_fields_and_refuses_what_it_cannot_hash
     assert key != program_key(fn, (ls, jnp.ones(3, jnp.int32)))  # dtype
     assert key != program_key(fn, (for_forward_runs(ls), jnp.ones(3)))  # a static field
     assert key != program_key(fn, (get_estimator("nd"), jnp.ones(3)))  # another estimator
-    assert key != program_key(reproduction._thesis_solution, (ls, jnp.ones(3)))  # function
+    assert key != program_key(plant.plant_solution, (ls, jnp.ones(3)))  # function
+    flagged = program_key(fn, ((ls, jnp.ones(3)), {"moments": True}))  # a keyword's value
+    assert flagged != program_key(fn, ((ls, jnp.ones(3)), {"moments": False}))
     assert program_key(fn, (_UserModule(),)) is None  # a user's type: its code is unknown
     assert program_key(fn, (ls, lambda x: x)) is None  # a function as a leaf
     assert program_key(_fresh_programs, (ls,)) is None  # not a package function

@@ -2,10 +2,11 @@
 
 The persistent compilation cache keeps XLA's compiled executables, but a new process still
 traces and lowers the program before it can look one up: 5-8 s of Python for the thesis
-reproduction's program of four estimators, against 1 s to load its executable. A
+reproduction's four estimators, against 1 s to load their executables. A
 `PersistentProgram` keeps the lowered program itself, serialised by `jax.export`, so a later
 process with the same configuration skips tracing: it deserialises the program and compiles
-it, which the persistent cache turns into a load.
+it, which the persistent cache turns into a load. The package keeps this way the plant's
+solve (`simulate` called eagerly), `reproduce`'s programs and the log runner's.
 
 What the key covers, so that a stored program is only ever reused where tracing would give
 the same one:
@@ -136,12 +137,13 @@ def _aval(leaf) -> jax.ShapeDtypeStruct:
     return jax.ShapeDtypeStruct(np.shape(leaf), leaf.dtype, weak_type=weak)
 
 
-def program_key(fn: Callable, args: tuple) -> str | None:
-    """The hex key of `fn(*args)`'s traced program, or None where the key cannot cover it.
+def program_key(fn: Callable, args) -> str | None:
+    """The hex key of `fn`'s traced program for `args`, or None where the key cannot cover it.
 
     Args:
         fn: a module-level function of the package.
-        args: its positional arguments (pytrees).
+        args: its arguments, any pytree of them (`PersistentProgram` gives (positional
+            args, keyword args) with the defaults filled in).
 
     Returns:
         A sha256 hex digest, or None (then the program is traced as usual).
@@ -212,7 +214,8 @@ def _export(fn, dynamic, static, treedef) -> tuple[bytearray, object]:
     def flat(*raw):
         leaves = [jax.random.wrap_key_data(r, impl=i) if k else r
                   for r, k, i in zip(raw, keys, impls, strict=True)]  # fmt: skip
-        out = fn(*eqx.combine(jax.tree.unflatten(treedef, leaves), static))
+        args, kwargs = eqx.combine(jax.tree.unflatten(treedef, leaves), static)
+        out = fn(*args, **kwargs)
         arrays, out_static = eqx.partition(out, eqx.is_array)
         out_leaves, out_treedef = jax.tree.flatten(arrays)
         slots = [_Slot(i, jax.typeof(x).weak_type) for i, x in enumerate(out_leaves)]
@@ -255,22 +258,22 @@ class PersistentProgram:
         self.stats = {"traced": 0, "loaded": 0, "reused": 0, "plain": 0}
         functools.update_wrapper(self, fn)
 
-    def lower(self, *args):
-        """`eqx.filter_jit(fn).lower(*args)`: the program as `jax.jit` traces it."""
-        return self.jitted.lower(*args)
+    def lower(self, *args, **kwargs):
+        """`eqx.filter_jit(fn).lower(...)`: the program as `jax.jit` traces it."""
+        return self.jitted.lower(*args, **kwargs)
 
     def __call__(self, *args, **kwargs):
         # Keywords and defaults made positional: f(x) and f(x, flag=False) are one program.
         bound = self._signature.bind(*args, **kwargs)
         bound.apply_defaults()
-        args = bound.args
+        call = (bound.args, bound.kwargs)
         folder = directory()
-        key = None if folder is None else program_key(self.fn, args)
-        stored = None if key is None else self._program(folder, key, args)
+        key = None if folder is None else program_key(self.fn, call)
+        stored = None if key is None else self._program(folder, key, call)
         if stored is None:
             self.stats["plain"] += 1
-            return self.jitted(*args)
-        arrays, _ = eqx.partition(args, eqx.is_array)
+            return self.jitted(*bound.args, **bound.kwargs)
+        arrays, _ = eqx.partition(call, eqx.is_array)
         # The exported call's outputs are committed to the device; inputs committed too, so
         # that feeding an output back (a log's filter state, piece after piece) is the
         # same compiled program and not a second compile for another input placement.
@@ -279,7 +282,7 @@ class PersistentProgram:
                for x in jax.tree.leaves(arrays)]  # fmt: skip
         return stored.output(stored.call(*raw))
 
-    def _program(self, folder: Path, key: str, args) -> _Stored | None:
+    def _program(self, folder: Path, key: str, call) -> _Stored | None:
         if key in self._programs:
             self.stats["reused"] += 1
             return self._programs[key]
@@ -288,7 +291,7 @@ class PersistentProgram:
         if stored is not None:
             self.stats["loaded"] += 1
         else:
-            stored = self._trace(path, args)
+            stored = self._trace(path, call)
             if stored is None:
                 return None
             self.stats["traced"] += 1
@@ -307,8 +310,8 @@ class PersistentProgram:
             _log.info("traced program %s unreadable (%.300s); tracing again", path.name, err)
             return None
 
-    def _trace(self, path: Path, args) -> _Stored | None:
-        arrays, static = eqx.partition(args, eqx.is_array)
+    def _trace(self, path: Path, call) -> _Stored | None:
+        arrays, static = eqx.partition(call, eqx.is_array)
         dynamic, treedef = jax.tree.flatten(arrays)
         try:
             blob, template = _export(self.fn, dynamic, static, treedef)

@@ -15,6 +15,7 @@ import numpy as np
 from .._checks import check_finite, check_increasing, is_concrete
 from .._solver_stats import failure_message, no_host_callbacks, save_at, solve_statistics
 from .._types import Array, ArrayLike, Bool, Float, Int, RealLike, ScalarLike
+from ..exported_programs import persistent_program
 from .body import (
     heave_pitch_accelerations,
     normal_loads,
@@ -270,8 +271,13 @@ def simulate(
         x0 = eqx.error_if(x0, x0[0] < MIN_SPEED, SPEED_MESSAGE)
 
     raises = throw and not eager  # diffrax's own throw, under the caller's trace
-    sol = plant_solution(vehicle, tire, maneuver, x0, ts, rtol=rtol, atol=atol, solver=solver,
-                         max_steps=max_steps, record_steps=record_steps, throw=raises)  # fmt: skip
+    # Called eagerly, the solve is its own program, kept traced on disk where the persistent
+    # cache is on (`exported_programs`): a later process loads it instead of tracing
+    # diffrax again. The outputs stay outside it, eager: fused into the solve's program they
+    # would differ in the last digits.
+    solve = _kept_solution if eager else plant_solution
+    sol = solve(vehicle, tire, maneuver, x0, ts, rtol=rtol, atol=atol, solver=solver,
+                max_steps=max_steps, record_steps=record_steps, throw=raises)  # fmt: skip
     return trajectory_of(sol, vehicle, tire, maneuver, x0, ts, record_steps=record_steps,
                          raise_on_failure=throw and eager, flag_low_speed=not throw)  # fmt: skip
 
@@ -292,9 +298,8 @@ def plant_solution(
 ) -> diffrax.Solution:
     """The plant's diffrax solve alone, unchecked: `simulate` without its checks and outputs.
 
-    A caller that compiles the solve as its own program (`reproduce` keeps it on disk) and
-    computes the outputs eagerly with `trajectory_of` gets `simulate`'s numbers bit for bit:
-    the outputs, fused into the solve's program, would differ in the last digits.
+    `simulate` compiles it as its own program when called eagerly and computes the outputs
+    with `trajectory_of`.
 
     Args:
         vehicle, tire, maneuver, rtol, atol, max_steps, record_steps: as in `simulate`.
@@ -325,6 +330,9 @@ def plant_solution(
             max_steps=max_steps,
             throw=throw,
         )
+
+
+_kept_solution = persistent_program(plant_solution)
 
 
 def trajectory_of(

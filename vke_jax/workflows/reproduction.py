@@ -28,13 +28,7 @@ from ..exported_programs import persistent_program
 from ..filters.continuous import ContinuousOptions, ContinuousStats, solve_failures, summarize_stats
 from ..vehicle.maneuvers import ThesisManeuver
 from ..vehicle.params import BurckhardtParams, VehicleParams
-from ..vehicle.plant import (
-    Trajectory,
-    initial_state,
-    plant_solution,
-    sample_times,
-    trajectory_of,
-)
+from ..vehicle.plant import Trajectory, simulate
 from ..vehicle.sensors import sample_sensors
 from ..vehicle.tire import TireParams
 from .montecarlo.batch import check_offsets_seeds, check_speeds
@@ -148,21 +142,6 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
-def _thesis_solution(vehicle, tire, x0, ts):
-    return plant_solution(vehicle, tire, ThesisManeuver(), x0, ts)
-
-
-# `simulate` of the thesis manoeuvre: the solve one program a later process loads instead of
-# tracing diffrax again, the outputs eager as in `simulate` (the same numbers).
-_solution_program = persistent_program(_thesis_solution)
-
-
-def _thesis_trajectory(vehicle, tire, ts):
-    x0 = initial_state(THESIS_VX0, vehicle)
-    sol = _solution_program(vehicle, tire, x0, ts)
-    return trajectory_of(sol, vehicle, tire, ThesisManeuver(), x0, ts)
-
-
 def reproduce(
     *,
     estimators: Sequence[str | AbstractEstimator] = THESIS_ESTIMATORS,
@@ -223,7 +202,7 @@ def reproduce(
     say(f"simulating the thesis manoeuvre ({duration} s at {rate} Hz)")
     tire = BurckhardtParams() if tire is None else tire
     vehicle = VehicleParams() if vehicle is None else vehicle
-    traj = _thesis_trajectory(vehicle, tire, sample_times(rate, duration))
+    traj = simulate(vehicle, tire, ThesisManeuver(), rate=rate, duration=duration)
     e = jnp.asarray(offsets, float)
     keys = jax.vmap(jax.random.key)(jnp.arange(seeds))
 
