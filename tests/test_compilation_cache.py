@@ -31,3 +31,22 @@ def test_default_directory_and_bad_threshold(monkeypatch, tmp_path):
     assert default_cache_dir() == os.path.join(str(tmp_path), "vke_jax", "xla")
     with pytest.raises(ValueError, match="min_compile_time_s must be >= 0"):
         enable_compilation_cache(str(tmp_path / "x"), min_compile_time_s=-1.0)
+
+
+def test_a_folder_without_room_for_traced_programs_still_keeps_the_compiled_ones(tmp_path):
+    cache = tmp_path / "xla"
+    cache.mkdir()
+    (cache / "traced").write_text("a file where the folder would go")
+    code = (
+        "import warnings, vke_jax\n"
+        "with warnings.catch_warnings(record=True) as caught:\n"
+        "    warnings.simplefilter('always')\n"
+        f"    print(vke_jax.enable_compilation_cache({str(cache)!r}))\n"
+        "print(vke_jax.exported_programs.directory())\n"
+        "print([str(w.message) for w in caught])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True)  # fmt: skip
+    folder, traced, messages = out.stdout.strip().splitlines()
+    assert folder == str(cache) and traced == "None"
+    assert "traced programs not kept" in messages

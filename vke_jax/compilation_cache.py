@@ -62,7 +62,12 @@ def enable_compilation_cache(
     jax.config.update("jax_compilation_cache_dir", directory)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-    exported_programs.set_directory(os.path.join(directory, "traced") if keep_traced else None)
+    traced = os.path.join(directory, "traced") if keep_traced else None
+    try:
+        exported_programs.set_directory(traced)
+    except OSError as err:  # the compiled programs are still kept; only tracing repeats
+        exported_programs.set_directory(None)
+        warnings.warn(f"traced programs not kept: {err}", stacklevel=2)
     return directory
 
 

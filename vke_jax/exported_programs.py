@@ -29,7 +29,8 @@ function, an object), or a repr that shows an object's address. So are programs 
 It is on where the persistent cache is on (`enable_compilation_cache`, the `vke` CLI by
 default), in the folder `traced/` inside the cache folder; `--no-compile-cache` and
 `VKE_JAX_NO_CACHE=1` turn both off. The files are Python pickles: keep the cache folder as
-private as your home folder.
+private as your home folder. As in JAX's cache, old entries stay (a new package version or
+configuration writes new ones, of 0.2-1 MB each): delete the folder to reclaim the space.
 """
 
 import contextlib
