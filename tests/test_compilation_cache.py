@@ -9,6 +9,13 @@ import pytest
 from vke_jax.compilation_cache import CACHE_ENV, default_cache_dir, enable_compilation_cache
 
 
+def _new_process(code: str) -> list[str]:
+    """The lines `python -c code` prints (a fresh process: the cache is set up once there)."""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True)  # fmt: skip
+    return out.stdout.strip().splitlines()
+
+
 def test_a_new_process_writes_its_compiled_program_to_the_cache(tmp_path):
     cache = tmp_path / "xla"
     code = (
@@ -17,9 +24,7 @@ def test_a_new_process_writes_its_compiled_program_to_the_cache(tmp_path):
         "print(vke_jax.exported_programs.directory())\n"
         "jax.jit(lambda x: jnp.sin(x) * 2.0)(jnp.ones(3)).block_until_ready()\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120, check=True)  # fmt: skip
-    assert out.stdout.split() == [str(cache), str(cache / "traced")]  # traced programs beside
+    assert _new_process(code) == [str(cache), str(cache / "traced")]  # traced programs beside
     assert any(cache.iterdir()), "no cache entry written"
 
 
@@ -45,8 +50,6 @@ def test_a_folder_without_room_for_traced_programs_still_keeps_the_compiled_ones
         "print(vke_jax.exported_programs.directory())\n"
         "print([str(w.message) for w in caught])\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120, check=True)  # fmt: skip
-    folder, traced, messages = out.stdout.strip().splitlines()
+    folder, traced, messages = _new_process(code)
     assert folder == str(cache) and traced == "None"
     assert "traced programs not kept" in messages
