@@ -56,6 +56,7 @@ def main() -> None:
 
     import jax.numpy as jnp
 
+    from vke_jax._host import usable_cores
     from vke_jax.compilation_cache import enable_compilation_cache
     from vke_jax.estimators import for_forward_runs, get_estimators
     from vke_jax.vehicle.maneuvers import ThesisManeuver
@@ -108,7 +109,7 @@ def main() -> None:
         with ThreadPoolExecutor(threads) as pool:
             return {k: v for one in pool.map(run, range(len(forward))) for k, v in one.items()}
 
-    threads = min(len(forward), rp._cores())
+    threads = min(len(forward), usable_cores())
     first_run_s = None
     for label, count in ((f"run (best, {threads} threads)", threads), ("run (best, 1 thread)", 1)):
         runs = []

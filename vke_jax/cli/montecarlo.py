@@ -27,6 +27,7 @@ import time
 
 import numpy as np
 
+from .._host import usable_cores
 from ..io import ensure_writable_dir, staged_dir, write_json
 from ..vehicle.maneuvers import MANEUVERS
 from ._args import parse_offsets
@@ -99,14 +100,6 @@ def _range(text: str) -> tuple[float, float]:
 
 def _names(text: str) -> tuple[str, ...]:
     return tuple(v.strip() for v in text.split(",") if v.strip())
-
-
-def usable_cores() -> int:
-    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # macOS, Windows
-        return max(1, os.cpu_count() or 1)
 
 
 def default_devices(args: argparse.Namespace) -> int:

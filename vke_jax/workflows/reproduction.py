@@ -9,7 +9,6 @@ default, `run_filter`) and "continuous" (the thesis' Kalman-Bucy form,
 `filters.continuous`), which also returns each solve's step statistics (Table 3).
 """
 
-import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
@@ -20,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._constants import ESTIMATE_NAMES, WINDOW
+from .._host import usable_cores
 from .._types import Array, Float
 from ..estimators import AbstractEstimator, for_forward_runs, get_estimators, truth_of
 from ..evaluation import consistency
@@ -135,13 +135,6 @@ def _estimate_grid(traj, e, keys, estimators, continuous):
 _program = persistent_program(_estimate_grid)
 
 
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
 def reproduce(
     *,
     estimators: Sequence[str | AbstractEstimator] = THESIS_ESTIMATORS,
@@ -217,7 +210,7 @@ def reproduce(
     def run(est):
         return jax.block_until_ready(_program(traj, e, keys, (est,), continuous))
 
-    with ThreadPoolExecutor(max_workers=min(len(forward), _cores())) as pool:
+    with ThreadPoolExecutor(max_workers=min(len(forward), usable_cores())) as pool:
         out = {name: runs for one in pool.map(run, forward) for name, runs in one.items()}
     return Reproduction(traj=traj, offsets=e, seeds=jnp.arange(seeds), estimators=estimators,
                         runs=out, mode=mode)  # fmt: skip
