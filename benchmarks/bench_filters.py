@@ -27,15 +27,18 @@ import jax.numpy as jnp
 import numpy as np
 
 import vke_jax as vke
-from vke_jax.estimators import default_nd_model, run_ls, run_nd, thesis_nd_model
+from vke_jax.estimators import default_nd_model, for_forward_runs, get_estimators, run_ls, run_nd
 from vke_jax.filters.models.linear_stochastic import LinearStochasticModel
-from vke_jax.workflows.reproduction import _estimate_all
+from vke_jax.workflows.reproduction import THESIS_ESTIMATORS, _estimate_all
 
 E = 0.1
 
 
 def programs(traj):
-    ls_model, nd_model, nd_thesis = LinearStochasticModel(), default_nd_model(), thesis_nd_model()
+    ls_model, nd_model = LinearStochasticModel(), default_nd_model()
+    # The estimators as `reproduce` runs them (registry objects, no checkpointing).
+    thesis = tuple(for_forward_runs(est.at_interval(1e-3))
+                   for est in get_estimators(THESIS_ESTIMATORS))  # fmt: skip
 
     def ls(key):
         run = run_ls(traj, vke.sample_sensors(traj, key=key), E, model=ls_model)
@@ -46,7 +49,7 @@ def programs(traj):
         return run.estimate, run.diverged
 
     def reproduction(key):
-        return _estimate_all(traj, jnp.asarray(E), key, ls_model, nd_model, nd_thesis, None)
+        return _estimate_all(traj, jnp.asarray(E), key, thesis, None)
 
     return {"ls": ls, "nd": nd, "reproduction": reproduction}
 

@@ -1,6 +1,7 @@
 """Traced programs kept on disk: a later process loads the reproduction's programs (and the
-plant's solve) and the log runner's instead of tracing them, with the same numbers; the key
-covers what tracing depends on, and arguments it cannot cover are jitted as usual."""
+plant's solve), the log runner's and a fit's gradient program instead of tracing them, with
+the same numbers; the key covers what tracing depends on, and arguments it cannot cover are
+jitted as usual."""
 
 import equinox as eqx
 import jax
@@ -9,12 +10,27 @@ import numpy as np
 import pytest
 from helpers import programs_compiled, small_log
 
-from vke_jax import exported_programs
+from vke_jax import (
+    AttributePath,
+    BurckhardtParams,
+    ThesisManeuver,
+    Trainable,
+    TuningBatch,
+    VehicleParams,
+    exported_programs,
+    fit,
+    make_loss,
+    preset_trainables,
+    sample_sensors,
+    simulate,
+)
 from vke_jax.estimators import for_forward_runs, get_estimator
 from vke_jax.exported_programs import PersistentProgram, program_key
 from vke_jax.vehicle import plant
 from vke_jax.workflows import logs, reproduction
 from vke_jax.workflows.reproduction import reproduce
+from vke_jax.workflows.tuning import fitting
+from vke_jax.workflows.tuning.transforms import initial_unconstrained
 
 TINY = dict(estimators=("kinematic",), seeds=2, offsets=(0.5,), rate=100.0, duration=0.3)
 
@@ -128,3 +144,66 @@ def test_a_kept_log_program_compiles_once_and_gives_the_numbers_of_jax_jit(kept_
     assert len(compiled) == 1, compiled
     assert logs._chunk_program.stats == {"traced": 1, "loaded": 0, "reused": 1, "plain": 0}
     assert np.array_equal(plain.table, kept.table, equal_nan=True)
+
+
+def _tiny_batch():
+    traj = simulate(VehicleParams(), BurckhardtParams(), ThesisManeuver(), rate=100.0,
+                    duration=0.3)  # fmt: skip
+    z = sample_sensors(traj, key=jax.random.key(3))
+    return TuningBatch(traj, z[None], jnp.full((1,), 0.5))
+
+
+def test_the_key_covers_a_fit_of_make_loss_and_preset_trainables():
+    batch = _tiny_batch()
+    ls = get_estimator("ls")
+    fn = fitting._loss_value_and_grad
+
+    def key_of(loss, trainables, gradient="reverse"):
+        theta = initial_unconstrained(ls.model, trainables)
+        return program_key(fn, (theta, ls.model, batch, loss, tuple(trainables), gradient))
+
+    q = preset_trainables(ls, ["q"])
+    key = key_of(make_loss("rmse", ls), q)
+    assert key is not None and key == key_of(make_loss("rmse", "ls"), preset_trainables(ls, ["q"]))
+    assert key != key_of(make_loss("nll", ls), q)  # the loss kind
+    assert key != key_of(make_loss("rmse", ls, quantities=("vx", "vy")), q)
+    assert key != key_of(make_loss("rmse", ls, scales={"vy": 0.05}), q)
+    assert key != key_of(make_loss("rmse", ls, window=(0.1, 0.3)), q)
+    assert key != key_of(make_loss("rmse", ls), preset_trainables(ls, ["q", "r"]))
+    assert key != key_of(make_loss("rmse", ls), q, gradient="forward")
+    own = [Trainable("Q", lambda m: m.Q, "diag_exp")]  # a lambda: traced as usual
+    assert key_of(make_loss("rmse", ls), own) is None
+    assert AttributePath("Q") == AttributePath("Q") != AttributePath("R")
+    with pytest.raises(ValueError, match="needs attribute names"):
+        AttributePath("tire.c2")
+
+
+def test_a_later_process_loads_a_fit_s_gradient_program_with_the_numbers_of_jax_jit(
+    kept_in, monkeypatch
+):
+    batch = _tiny_batch()
+    ls = get_estimator("ls")
+    loss = make_loss("rmse", ls, quantities=("r", "Fyf"), window=(0.0, 0.3))
+
+    def tune():  # forward mode: 5 tangents, a program that compiles faster than reverse's
+        return fit(ls.model, preset_trainables(ls, ["r"]), loss, batch, steps=2,
+                   gradient="forward", progress=False)  # fmt: skip
+
+    exported_programs.set_directory(None)
+    plain = tune()  # jax.jit, as without a cache folder
+    exported_programs.set_directory(kept_in)
+    monkeypatch.setattr(fitting, "_value_and_grad",
+                        PersistentProgram(fitting._loss_value_and_grad))  # fmt: skip
+    first = tune()
+    assert fitting._value_and_grad.stats == {"traced": 1, "loaded": 0, "reused": 2, "plain": 0}
+    # A new process: only the file.
+    monkeypatch.setattr(fitting, "_value_and_grad",
+                        PersistentProgram(fitting._loss_value_and_grad))  # fmt: skip
+    second = tune()
+    assert fitting._value_and_grad.stats == {"traced": 0, "loaded": 1, "reused": 2, "plain": 0}
+    assert plain.ok and np.isfinite(plain.final_loss) and plain.steps == 2
+    for result in (first, second):
+        assert result.final_loss == plain.final_loss and result.steps == 2
+        for name, values in plain.history.items():
+            np.testing.assert_array_equal(result.history[name], values)
+        np.testing.assert_array_equal(result.params.R, plain.params.R)

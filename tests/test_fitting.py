@@ -275,11 +275,11 @@ def test_frozen_trainables_stay_and_share_the_compiled_gradient():
                  progress=False)  # fmt: skip
     assert float(only_b.params["a"]) == 2.0 and float(only_b.params["b"]) < 2.5
     np.testing.assert_array_equal(only_b.history["a"], 2.0)
-    traced = fitting._value_and_grad._cached._cache_size()
+    traced = fitting._value_and_grad.jitted._cached._cache_size()
     only_a = fit(params, trainables, loss, None, learning_rate=0.1, steps=30, frozen=("b",),
                  progress=False)  # fmt: skip
     assert float(only_a.params["b"]) == 3.0 and float(only_a.params["a"]) < 1.5
-    assert fitting._value_and_grad._cached._cache_size() == traced  # no new trace
+    assert fitting._value_and_grad.jitted._cached._cache_size() == traced  # no new trace
     with pytest.raises(ValueError, match=r"frozen names \['c'\] are not trainables"):
         fit(params, trainables, loss, None, frozen=("c",), progress=False)
     with pytest.raises(ValueError, match="every trainable is frozen"):

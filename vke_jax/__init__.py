@@ -102,6 +102,7 @@ from .workflows.reproduction import (  # noqa: E402
     summarize,
 )
 from .workflows.tuning import (  # noqa: E402
+    AttributePath,
     FitResult,
     Trainable,
     TuningBatch,
@@ -127,6 +128,7 @@ __all__ = [
     "AbstractDesignModel",
     "AbstractEstimator",
     "AbstractManeuver",
+    "AttributePath",
     "BurckhardtParams",
     "Dispersion",
     "EstimatorRun",

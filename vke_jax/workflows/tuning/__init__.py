@@ -1,13 +1,15 @@
 """Gradient-based tuning through the whole filter (optax), batched over noise seeds.
 
 The user says which leaves are trainable with `Trainable(name, where, transform)`: `where`
-picks the leaf out of the parameters (as in `eqx.tree_at`), `transform` maps an
+picks the leaf out of the parameters (as in `eqx.tree_at`; the presets use an
+`AttributePath`, which fits and processes can share programs by), `transform` maps an
 unconstrained array to the leaf's value (positivity by `exp`/`softplus`, a covariance by its
 log-diagonal or a Cholesky factor). `fit` runs an optax optimiser on the unconstrained
 values, records a history (loss, gradient norm, values per step), rejects a step whose loss
 or gradient is not finite (and stops, keeping the last good parameters), and can stop early.
 
-Losses are pure functions of (parameters, batch) built by `make_loss(kind, estimator)`:
+Losses are pure functions of (parameters, batch) built by `make_loss(kind, estimator)` (a
+`Loss` Module, so that its settings key the kept gradient program):
 the parameters are the estimator's design model, the loss runs
 `estimator.replace(model=model).run_record(...)` on every record of the batch.
 - "rmse": supervised, against the simulator's truth. The loss is the mean over the chosen
@@ -64,6 +66,7 @@ from .losses import (
     DEFAULT_SCALES,
     LOSS_KINDS,
     ROBUST_ND_NLL,
+    Loss,
     make_loss,
     smoothing_width,
     student_t_nll,
@@ -84,6 +87,7 @@ from .presets import (
 )
 from .session import TuningOutcome, run_tuning, tire_coefficients, tuning_report
 from .transforms import (
+    AttributePath,
     Trainable,
     Transform,
     apply_unconstrained,
@@ -99,7 +103,9 @@ __all__ = [
     "LOSS_KINDS",
     "ROBUST_ND_NLL",
     "TUNE_TARGETS",
+    "AttributePath",
     "FitResult",
+    "Loss",
     "Trainable",
     "Transform",
     "TuningBatch",

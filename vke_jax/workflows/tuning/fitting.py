@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ...exported_programs import persistent_program
 from .transforms import (
     Trainable,
     apply_unconstrained,
@@ -44,14 +45,18 @@ def value_and_grad_of(f: Callable, gradient: str = "reverse") -> Callable:
     return forward
 
 
-@eqx.filter_jit
-def _value_and_grad(theta, params, batch, loss, trainables, gradient):
-    # Module level, with `loss`, `trainables` and `gradient` static: fits with the same
-    # ones (another start, other frozen leaves) reuse one traced, compiled program.
+def _loss_value_and_grad(theta, params, batch, loss, trainables, gradient):
     def of_theta(th):
         return loss(apply_unconstrained(params, trainables, th), batch)
 
     return value_and_grad_of(of_theta, gradient)(theta)
+
+
+# Module level, with `loss`, `trainables` and `gradient` as arguments: fits with the same
+# ones (another start, other frozen leaves) reuse one traced, compiled program, and with a
+# `make_loss` loss and preset trainables (`AttributePath`s) a later process its traced
+# program (`persistent_program`; a lambda or a closure of the user's is jitted as usual).
+_value_and_grad = persistent_program(_loss_value_and_grad)
 
 
 class FitResult(eqx.Module):

@@ -1,7 +1,7 @@
 """Losses of the parameters of an estimator's design model: rmse, nll and nees."""
 
 import dataclasses
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import equinox as eqx
 import jax
@@ -128,7 +128,7 @@ def make_loss(
     options: FilterOptions | None = None,
     dof: float | None = None,
     wheel_speed_smoothing: int = 1,
-) -> Callable:
+) -> "Loss":
     """A loss `loss(model, batch) -> scalar` that runs the estimator over every seed.
 
     The parameters are the estimator's design model: the loss runs
@@ -155,7 +155,7 @@ def make_loss(
             data (the division happens inside the loss only).
 
     Returns:
-        loss(model, batch) -> () scalar: "rmse" dimensionless, "nll" nats per sample,
+        A `Loss`, loss(model, batch) -> () scalar: "rmse" dimensionless, "nll" nats per sample,
         "nees", "anees" and "consistency" dimensionless.
 
     Raises:
@@ -174,40 +174,75 @@ def make_loss(
         if not quantities:
             raise ValueError(f"the nees loss has no quantity left: {est.name} reports no "
                              "std of the ones asked for; choose others.")  # fmt: skip
-    idx = jnp.array([ESTIMATE_NAMES.index(q) for q in quantities])
-    scale = jnp.array([scales[q] for q in quantities])
+    return Loss(kind, est, tuple(quantities), tuple(float(scales[q]) for q in quantities),
+                tuple(float(w) for w in window), None if dof is None else float(dof),
+                int(wheel_speed_smoothing))  # fmt: skip
 
-    def one(model, traj, z, e):
-        if wheel_speed_smoothing != 1:
-            z = smooth_wheel_speeds(z, wheel_speed_smoothing)
+
+class Loss(eqx.Module):
+    """A loss of an estimator's design model, `loss(model, batch) -> scalar` (`make_loss`).
+
+    A Module rather than a closure: its settings are fields the programs that run it can
+    key on, so a `fit` of the same loss in a later process loads its traced gradient
+    program (`exported_programs`) instead of tracing it again.
+
+    Attributes:
+        kind: one of `LOSS_KINDS`. estimator: the estimator whose design model is tuned (its
+            own model is replaced by the one the loss is called with).
+        quantities: the quantities of the rmse/nees losses. scales: their RMSE scales [SI].
+        window: the losses' time window [s]. dof: the Student-t degrees of freedom of the
+            nll loss (None: Gaussian). wheel_speed_smoothing: the wheel speeds' averaging
+            width [samples] (1: none).
+    """
+
+    kind: str = eqx.field(static=True)
+    estimator: AbstractEstimator
+    quantities: tuple[str, ...] = eqx.field(static=True)
+    scales: tuple[float, ...] = eqx.field(static=True)
+    window: tuple[float, float] = eqx.field(static=True)
+    dof: float | None = eqx.field(static=True)
+    wheel_speed_smoothing: int = eqx.field(static=True)
+
+    # Hashed and compared as the function it is (its fields hold arrays, which a Module
+    # would hash): `jax.jit(loss)` caches it as it did the closure this class replaced.
+    def __hash__(self):
+        return object.__hash__(self)
+
+    def __eq__(self, other):
+        return self is other
+
+    def _one(self, model, traj, z, e):
+        kind, est, width = self.kind, self.estimator, self.wheel_speed_smoothing
+        if width != 1:
+            z = smooth_wheel_speeds(z, width)
             if model.wheel_speed_noise is not None:
                 model = eqx.tree_at(
-                    lambda m: m.wheel_speed_noise,
-                    model,
-                    model.wheel_speed_noise / wheel_speed_smoothing,
+                    lambda m: m.wheel_speed_noise, model, model.wheel_speed_noise / width
                 )
         run = est.replace(model=model).run_record(traj, z, e)
-        mask = window_mask(traj.ts, window).astype(float)
+        mask = window_mask(traj.ts, self.window).astype(float)
         if kind == "nll":
             # Over the window: the first samples are dominated by the P0 = 1e6 prior.
-            nll = -run.result.loglik if dof is None else student_t_nll(run.result, dof)
+            nll = -run.result.loglik if self.dof is None else student_t_nll(run.result, self.dof)
             return jnp.sum(mask * nll) / jnp.sum(mask)
         if kind in ("anees", "consistency"):
             nees, nis = consistency.nees_nis_series(est, run, traj)
             return jnp.stack([jnp.sum(mask * nees), jnp.sum(mask * nis)]) / jnp.sum(mask)
+        idx = jnp.array([ESTIMATE_NAMES.index(q) for q in self.quantities])
         err = (run.estimate - truth_of(traj))[:, idx]
         if kind == "rmse":
             return jnp.sum(mask[:, None] * err**2, axis=0) / jnp.sum(mask)
         nees = jnp.sum((err / run.std[:, idx]) ** 2, axis=-1)
         return jnp.sum(mask * nees) / jnp.sum(mask)
 
-    def single(model, traj, z, e):
-        per_seed = jax.vmap(one, in_axes=(None, None, 0, 0))(model, traj, z, e)
+    def _single(self, model, traj, z, e):
+        kind, est = self.kind, self.estimator
+        per_seed = jax.vmap(self._one, in_axes=(None, None, 0, 0))(model, traj, z, e)
         if kind == "nll":
             return jnp.mean(per_seed)
         if kind == "rmse":
             mse = jnp.mean(per_seed, axis=0)  # (k,) mean square error over seeds
-            return jnp.mean(mse / scale**2)
+            return jnp.mean(mse / jnp.array(self.scales) ** 2)
         if kind in ("anees", "consistency"):
             # The log of ANEES / n: a filter twice too confident costs what one twice too
             # cautious does, so manoeuvres on either side of consistency pull alike.
@@ -217,14 +252,14 @@ def make_loss(
                 return state**2
             innovation = jnp.log(anis / est.nis_dof)
             return (state / ANEES_LOG_TOLERANCE) ** 2 + (innovation / ANIS_LOG_TOLERANCE) ** 2
-        return (jnp.mean(per_seed) / len(quantities) - 1.0) ** 2
+        return (jnp.mean(per_seed) / len(self.quantities) - 1.0) ** 2
 
-    def loss(model, batch: TuningBatch):
+    def __call__(self, model, batch: TuningBatch) -> Float[Array, ""]:
+        """The loss of design model `model` on `batch` (a `TuningBatch`): a () scalar."""
         if batch.maneuvers is None:
-            return single(model, batch.traj, batch.z, batch.e)
+            return self._single(model, batch.traj, batch.z, batch.e)
         # One program for every manoeuvre: the trajectories are stacked, not unrolled.
-        per_maneuver = jax.vmap(single, in_axes=(None, 0, 0, 0))(model, batch.traj, batch.z,
-                                                                 batch.e)  # fmt: skip
+        per_maneuver = jax.vmap(self._single, in_axes=(None, 0, 0, 0))(
+            model, batch.traj, batch.z, batch.e
+        )
         return jnp.mean(per_maneuver)
-
-    return loss

@@ -19,7 +19,7 @@ from .losses import (
     tunable_estimator,
     wheel_speed_smoothing_problem,
 )
-from .transforms import Trainable
+from .transforms import AttributePath, Trainable
 
 TUNE_TARGETS = ("q", "r", "burckhardt", "lambda-noise", "tire")
 # The Magic Formula coefficients "tire" tunes by default: the ones the NLL of the thesis'
@@ -162,15 +162,15 @@ def preset_trainables(
         if target not in TUNE_TARGETS:
             raise ValueError(f"unknown tuning target {target!r}; choose from {TUNE_TARGETS}.")
         if target == "q":
-            out.append(Trainable("Q", lambda m: m.Q, "diag_exp"))
+            out.append(Trainable("Q", AttributePath("Q"), "diag_exp"))
         elif target == "r":
-            out.append(Trainable("R", lambda m: m.R, "diag_exp"))
+            out.append(Trainable("R", AttributePath("R"), "diag_exp"))
         elif target == "burckhardt":
             if not has_tire(est.model) or not isinstance(est.model.tire, BurckhardtParams):
                 raise ValueError(f"--tune {target} needs the ND filter (--filter nd) or "
                                  f"another with a tire model; {est.name} has none.")  # fmt: skip
-            out.append(Trainable("c2", lambda m: m.tire.c2, "exp"))
-            out.append(Trainable("c3", lambda m: m.tire.c3, "exp"))
+            out.append(Trainable("c2", AttributePath("tire", "c2"), "exp"))
+            out.append(Trainable("c3", AttributePath("tire", "c3"), "exp"))
         elif target == "tire":
             out.extend(_tire_trainables(est, tire_keys))
         else:
@@ -178,7 +178,7 @@ def preset_trainables(
             if i is None:
                 raise ValueError(f"--tune {target} needs the ND filter (--filter nd) or "
                                  f"another with a state lam; {est.name} has none.")  # fmt: skip
-            out.append(Trainable("q_lambda", lambda m: m.Q, "exp", index=(i, i)))
+            out.append(Trainable("q_lambda", AttributePath("Q"), "exp", index=(i, i)))
     return out
 
 
@@ -200,7 +200,7 @@ def _tire_trainables(est, keys: Sequence[str]) -> list[Trainable]:
         # scale (PKX1 ~ 20, PDX1 ~ 1); a coefficient at 0 is tuned as it is.
         value = float(np.asarray(getattr(tire, key)))
         transform = "exp" if value > 0 else "neg_exp" if value < 0 else "identity"
-        out.append(Trainable(key, lambda m, k=key: getattr(m.tire, k), transform))
+        out.append(Trainable(key, AttributePath("tire", key), transform))
     return out
 
 

@@ -55,12 +55,54 @@ def _inverse(transform: str, value):
     return _forward(transform, value)  # raises the unknown-transform error
 
 
+class AttributePath:
+    """A `where` for `Trainable` (and `eqx.tree_at`): the attributes `names` in turn.
+
+    `AttributePath("tire", "c2")` reads `m.tire.c2`, as `lambda m: m.tire.c2` does, but two
+    equal paths compare equal and its repr shows the path: fits with the same trainables
+    share one compiled program, and a later process loads their traced program
+    (`exported_programs`), which a lambda's identity would prevent.
+
+    Example:
+        >>> from vke_jax import BurckhardtParams
+        >>> AttributePath("c2")(BurckhardtParams())
+        26.0
+        >>> AttributePath("tire", "c2") == AttributePath("tire", "c2")
+        True
+    """
+
+    __slots__ = ("names",)
+
+    def __init__(self, *names: str):
+        if not names or not all(isinstance(n, str) and n.isidentifier() for n in names):
+            raise ValueError(f"an attribute path needs attribute names, got {names!r}.")
+        object.__setattr__(self, "names", names)
+
+    def __setattr__(self, name, value):
+        raise AttributeError("AttributePath is immutable.")
+
+    def __call__(self, tree):
+        for name in self.names:
+            tree = getattr(tree, name)
+        return tree
+
+    def __eq__(self, other):
+        return isinstance(other, AttributePath) and other.names == self.names
+
+    def __hash__(self):
+        return hash((AttributePath, self.names))
+
+    def __repr__(self):
+        return f"AttributePath{self.names!r}"
+
+
 class Trainable(eqx.Module):
     """One trainable leaf: a name for reports, where it sits, how it is constrained.
 
     Attributes:
         name: label in the history and reports (e.g. "c2", "Q_diag").
-        where: function from the parameters to the leaf, as for `eqx.tree_at`.
+        where: function from the parameters to the leaf, as for `eqx.tree_at`; an
+            `AttributePath` lets fits with equal trainables share their programs.
         transform: "exp" or "softplus" (positive scalar/array), "neg_exp" (negative),
             "identity", "diag_exp" (a diagonal covariance from its log-diagonal) or
             "cholesky" (a full covariance from a Cholesky factor with log-diagonal).
