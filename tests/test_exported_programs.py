@@ -29,7 +29,7 @@ from vke_jax.exported_programs import PersistentProgram, program_key
 from vke_jax.vehicle import plant
 from vke_jax.workflows import logs, reproduction
 from vke_jax.workflows.reproduction import reproduce
-from vke_jax.workflows.tuning import fitting
+from vke_jax.workflows.tuning import batches, fitting, session
 from vke_jax.workflows.tuning.transforms import initial_unconstrained
 
 TINY = dict(estimators=("kinematic",), seeds=2, offsets=(0.5,), rate=100.0, duration=0.3)
@@ -171,6 +171,10 @@ def test_the_key_covers_a_fit_of_make_loss_and_preset_trainables():
     assert key != key_of(make_loss("rmse", ls, window=(0.1, 0.3)), q)
     assert key != key_of(make_loss("rmse", ls), preset_trainables(ls, ["q", "r"]))
     assert key != key_of(make_loss("rmse", ls), q, gradient="forward")
+    # The loss before and after tuning and the held-out runs are kept too.
+    assert program_key(session._loss_value, (make_loss("rmse", ls), ls.model, batch))
+    held = (for_forward_runs(ls), (0.5, 3.0), batch.traj, batch.z, batch.e)
+    assert program_key(batches._run_held_out, held) is not None
     own = [Trainable("Q", lambda m: m.Q, "diag_exp")]  # a lambda: traced as usual
     assert key_of(make_loss("rmse", ls), own) is None
     assert AttributePath("Q") == AttributePath("Q") != AttributePath("R")

@@ -423,9 +423,9 @@ def test_loss_of_an_estimator_object_and_shared_held_out_program(short_traj):
     assert float(by_name) == float(by_object)
     # The held-out program is keyed on the estimator: another model reuses it.
     first = held_out_rmse(ls, model, batch, window=(0.1, 0.4))
-    size = batches._held_out._cached._cache_size()
+    size = batches._held_out.jitted._cached._cache_size()
     second = held_out_rmse("ls", vk.LinearStochasticModel(), batch, window=(0.1, 0.4))
-    assert batches._held_out._cached._cache_size() == size
+    assert batches._held_out.jitted._cached._cache_size() == size
     assert first != second
 
 

@@ -6,9 +6,9 @@ reproduction's four estimators, against 1 s to load their executables. A
 `PersistentProgram` keeps the lowered program itself, serialised by `jax.export`, so a later
 process with the same configuration skips tracing: it deserialises the program and compiles
 it, which the persistent cache turns into a load. The package keeps this way the plant's
-solve (`simulate` called eagerly), `reproduce`'s programs, the log runner's and `fit`'s
+solve (`simulate` called eagerly), `reproduce`'s programs, the log runner's, `fit`'s
 gradient program (for a `make_loss` loss and trainables whose `where` is an
-`AttributePath`, as the presets' are).
+`AttributePath`, as the presets' are) and `vke tune`'s loss and held-out programs.
 
 What the key covers, so that a stored program is only ever reused where tracing would give
 the same one:

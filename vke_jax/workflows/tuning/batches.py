@@ -12,6 +12,7 @@ from ..._constants import ESTIMATE_NAMES, WINDOW
 from ..._types import Array, Float
 from ...estimators import AbstractEstimator, for_forward_runs, get_estimator, truth_of
 from ...evaluation.metrics import rmse, window_mask
+from ...exported_programs import persistent_program
 from ...vehicle.maneuvers import AbstractManeuver, ThesisManeuver
 from ...vehicle.params import BurckhardtParams, VehicleParams
 from ...vehicle.plant import Trajectory, simulate
@@ -123,10 +124,7 @@ def held_out_runs(
     return _held_out(for_forward_runs(est), tuple(window), batch.traj, batch.z, batch.e)
 
 
-@eqx.filter_jit
-def _held_out(est, window, traj, z, e):
-    # The estimator's arrays (its model) are traced, the rest (name, options, priors) and
-    # the window are static: the program is keyed on the estimator, not on its numbers.
+def _run_held_out(est, window, traj, z, e):
     mask = window_mask(traj.ts, window)
 
     def one(zz, ee):
@@ -134,6 +132,12 @@ def _held_out(est, window, traj, z, e):
         return rmse(run.estimate, truth_of(traj), mask), run.lam
 
     return jax.vmap(one)(z, e)
+
+
+# The estimator's arrays (its model) are traced, the rest (name, options, priors) and the
+# window are static: the program is keyed on the estimator, not on its numbers, and kept
+# traced on disk where the persistent cache is on (`persistent_program`).
+_held_out = persistent_program(_run_held_out)
 
 
 def held_out_rmse(

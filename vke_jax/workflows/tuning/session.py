@@ -9,6 +9,7 @@ import numpy as np
 
 from ...estimators import AbstractEstimator
 from ...evaluation.metrics import friction_curve_error
+from ...exported_programs import persistent_program
 from ...vehicle.magic_formula import MagicFormulaParams
 from ...vehicle.maneuvers import MANEUVERS
 from ...vehicle.params import BurckhardtParams
@@ -41,6 +42,16 @@ class TuningOutcome(NamedTuple):
     trainables: tuple[Trainable, ...]
     result: FitResult
     report: dict
+
+
+def _loss_value(loss, model, batch):
+    return loss(model, batch)
+
+
+# The loss before and after tuning. Arrays traced, other leaves (an int setting of a model)
+# static; the callers make Python floats arrays first, so that they are traced too and every
+# model shares one program. Kept traced on disk like `fit`'s (`persistent_program`).
+_loss_program = persistent_program(_loss_value)
 
 
 def tire_coefficients(tire) -> dict[str, float]:
@@ -227,12 +238,9 @@ def run_tuning(
     est = est.at_interval(1.0 / float(rate))  # the sub-steps of the records' rate
     loss_fn = make_loss(loss, est, scales=scales, dof=nll["dof"],
                         wheel_speed_smoothing=nll["wheel_speed_smoothing"])  # fmt: skip
-    # Arrays traced, other leaves (an int setting of a model) static; Python floats made
-    # arrays first, so that they are traced too and every model shares one program.
-    compiled_loss = eqx.filter_jit(loss_fn)
 
     def loss_jit(model, batch):
-        return compiled_loss(float_leaves_as_arrays(model), batch)
+        return _loss_program(loss_fn, float_leaves_as_arrays(model), batch)
 
     before = {"train": float(loss_jit(model0, train)), "test": float(loss_jit(model0, test))}
     say(f"tuning {', '.join(t.name for t in trainables)} by the {loss} loss "
