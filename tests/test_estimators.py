@@ -21,6 +21,7 @@ from vke_jax.workflows.reproduction import reproduce, summarize
 from vke_jax.workflows.tuning import TuningBatch, fit, make_loss, preset_trainables
 
 RATE, DURATION = 200.0, 2.0
+CLI_DURATION = 3.0  # `vke reproduce` runs the thesis manoeuvre's 3 s
 
 # The user's estimator: the ND filter with a slower lambda random walk, under its own name.
 SLOW_LAMBDA = FilterEstimator(
@@ -107,12 +108,14 @@ def test_user_estimator_in_monte_carlo(registered):
 
 
 def test_user_estimator_in_the_reproduction(registered):
+    # The size of `test_cli_runs_registered_estimators` (the CLI's 3 s): one compiled
+    # program of the user's estimator serves both.
     rep = reproduce(estimators=("kinematic", registered), seeds=1, offsets=(0.5,), rate=RATE,
-                    duration=DURATION)  # fmt: skip
+                    duration=CLI_DURATION)  # fmt: skip
     rows = summarize(rep)
     assert [r["estimator"] for r in rows] == ["kinematic", "nd_slow_lambda"]
     assert rows[1]["diverged"] == 0 and set(rows[1]["rmse"]) == set(vk.ESTIMATE_NAMES)
-    assert rep.lam["nd_slow_lambda"].shape == (1, 1, int(RATE * DURATION) + 1)
+    assert rep.lam["nd_slow_lambda"].shape == (1, 1, int(RATE * CLI_DURATION) + 1)
 
 
 def test_user_estimator_on_a_log(registered, record):
@@ -132,8 +135,13 @@ def test_one_tuning_step_of_the_user_estimator(registered, record):
     batch = TuningBatch(traj, z[None], jnp.full((1,), 0.5))
     trainables = preset_trainables(registered, ["lambda-noise"])
     loss = make_loss("rmse", registered, quantities=("vx", "vy"))
-    result = fit(registered.model, trainables, loss, batch, steps=1, progress=False)
+    # Forward mode (one tangent): the same `fit` of the user's estimator, in a program that
+    # compiles in a fraction of the reverse one's time. The ND reverse-mode gradient is
+    # checked against central differences in test_fitting.
+    result = fit(registered.model, trainables, loss, batch, steps=1, progress=False,
+                 gradient="forward")  # fmt: skip
     assert result.ok and result.steps == 1 and np.isfinite(result.final_loss)
+    assert float(result.params.Q[9, 9]) != float(registered.model.Q[9, 9])  # it moved
 
 
 def test_tree_at_on_a_registered_estimator_is_an_estimator(record):

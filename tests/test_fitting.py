@@ -343,26 +343,30 @@ def test_friction_curve_error_sees_only_the_shape():
 @pytest.mark.slow
 def test_nd_burckhardt_shape_recovered_by_nll(thesis_traj_250):
     """Demonstration 2 at a small size: from c1=0.8, c2=20, c3=0.3 (scaled to c1 = 1, as
-    `vke tune` does), the robust NLL alone (no truth) recovers the curve's shape."""
+    `vke tune` does), the robust NLL alone (no truth) recovers the curve's shape. On
+    `nd_inputs`, the ND filter with wheel-speed inputs, as in notebook 03: the robust NLL
+    averages the measured wheel speeds, which the default `nd` carries as states."""
     import equinox as eqx
 
+    from vke_jax.estimators import input_nd_model
     from vke_jax.workflows.tuning import held_out_rmse
 
     traj = thesis_traj_250
     train, test = _batch(traj, [0, 1]), _batch(traj, [1000, 1001])
-    model = vk.default_nd_model()
+    model = input_nd_model()
     wrong = eqx.tree_at(lambda m: m.tire, model, vk.BurckhardtParams(0.8, 20.0, 0.3))
     start = scale_tire_to_unit_c1(wrong)
-    loss = make_loss("nll", "nd", dof=ROBUST_ND_NLL["dof"],
+    loss = make_loss("nll", "nd_inputs", dof=ROBUST_ND_NLL["dof"],
                      wheel_speed_smoothing=smoothing_width(0.036, 250.0))  # fmt: skip
-    result = fit(start, preset_trainables("nd", ["burckhardt"]), loss, train,
+    result = fit(start, preset_trainables("nd_inputs", ["burckhardt"]), loss, train,
                  learning_rate=0.1, steps=30, progress=False)  # fmt: skip
     assert result.ok
     tire = result.params.tire
     assert abs(float(tire.c2) - 26.0) < 0.1 * 26.0
     error = friction_curve_error(tire, vk.BurckhardtParams())  # s in [0, 0.3]
     assert error < 0.05 < friction_curve_error(wrong.tire, vk.BurckhardtParams()), error
-    tuned, true = held_out_rmse("nd", result.params, test), held_out_rmse("nd", model, test)
+    tuned = held_out_rmse("nd_inputs", result.params, test)
+    true = held_out_rmse("nd_inputs", model, test)
     for q in ("vx", "vy"):
         assert tuned[q] < 1.2 * true[q], (q, tuned[q], true[q])
 
@@ -370,21 +374,25 @@ def test_nd_burckhardt_shape_recovered_by_nll(thesis_traj_250):
 @pytest.mark.slow
 def test_nd_lambda_noise_tuned_by_nll_follows_the_drop_faster(thesis_traj_250):
     """Demonstration 3 at a small size: NLL raises q_lambda; lambda reaches the new level
-    after the 0.6 s drop sooner than with the thesis' Q = 0."""
+    after the 0.6 s drop sooner than with the thesis' Q = 0. On `nd_inputs`, as in notebook
+    03 (the default `nd` follows a friction change by its jump test instead)."""
+    from vke_jax.estimators import input_nd_model
     from vke_jax.evaluation.consistency import friction_recovery_time
 
     traj = thesis_traj_250
     train, test = _batch(traj, [0, 1]), _batch(traj, [1000, 1001])
-    model = vk.default_nd_model(q_lambda=1e-4)
-    result = fit(model, preset_trainables("nd", ["lambda-noise"]), make_loss("nll", "nd"),
+    trainables = preset_trainables("nd_inputs", ["lambda-noise"])
+    result = fit(input_nd_model(q_lambda=1e-4), trainables, make_loss("nll", "nd_inputs"),
                  train, learning_rate=0.3, steps=20, progress=False)  # fmt: skip
-    assert float(result.params.Q[7, 7]) > 10 * 1e-4
+    assert float(result.params.Q[trainables[0].index]) > 10 * 1e-4
+    est = vk.get_estimator("nd_inputs")
 
     def recovery(m):
-        lam = jax.jit(jax.vmap(lambda z, e: vk.run_nd(traj, z, e, model=m).lam))(test.z, test.e)
+        run = jax.vmap(lambda z, e: est.replace(model=m).run_record(traj, z, e).lam)
+        lam = jax.jit(run)(test.z, test.e)
         return np.array([float(friction_recovery_time(traj.ts, x, traj.lam)) for x in lam])
 
-    tuned, frozen = recovery(result.params), recovery(vk.default_nd_model(q_lambda=0.0))
+    tuned, frozen = recovery(result.params), recovery(input_nd_model(q_lambda=0.0))
     assert np.all(np.isfinite(tuned)) and np.all(tuned < np.nan_to_num(frozen, nan=np.inf))
 
 

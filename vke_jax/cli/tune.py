@@ -64,9 +64,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--nll-dof", type=_dof, default=None,
                    help="nll loss: degrees of freedom of a Student-t innovation likelihood, "
                    "or 'gaussian' (default: 5 for a filter whose wheel speeds are inputs, "
-                   "e.g. ND; gaussian for LS)")  # fmt: skip
+                   "nd_inputs and nd_static; gaussian for the others)")  # fmt: skip
     p.add_argument("--smooth-wheel-speeds", type=_seconds, default=None, metavar="SECONDS",
-                   help="nll loss of a filter whose wheel speeds are inputs (ND): run it on "
+                   help="nll loss of a filter whose wheel speeds are inputs (nd_inputs, "
+                   "nd_static): run it on "
                    "wheel speeds averaged over this window, against the input-noise bias "
                    "(default 0.036 s; 0: raw)")  # fmt: skip
     p.add_argument("--gradient", choices=("reverse", "forward"), default="reverse",

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._batching import batched_like
 from .._checks import check_covariance, check_finite, check_increasing, is_concrete
 from .._linalg import symmetrize
 from .._types import Array, ArrayLike, Bool, Float, Int
@@ -831,6 +832,12 @@ def _run_steps(model, state, ts, us, zs, options, valid, *, transition):
     ts = jnp.asarray(ts, float)
     ok = jnp.ones(ts.shape, bool) if valid is None else jnp.asarray(valid, bool)
     sequence = (ts, jnp.asarray(us, float), jnp.asarray(zs, float), ok)
+    # The carries the posterior decides, batched as the inputs are: the scan's batching
+    # rule then settles in one round instead of several (`_batching`).
+    x, P, diverged, index = batched_like(
+        (state.x, state.P, state.diverged, state.diverged_index), (model, state, sequence)
+    )
+    state = state._replace(x=x, P=P, diverged=diverged, diverged_index=index)
     state, (x, P_diag, P_full, y, y_std, info, prediction) = jax.lax.scan(
         jax.checkpoint(body) if options.checkpoint else body, state, sequence
     )

@@ -48,8 +48,8 @@ def wheel_speed_smoothing_problem(estimator: AbstractEstimator) -> str | None:
     """
     model = estimator.model
     if model is None or "omega_f" not in model.input_names:
-        return (f"is for a filter whose wheel speeds are inputs (the ND filter); the "
-                f"{estimator.name.upper()} filter measures them.")  # fmt: skip
+        return (f"is for a filter whose wheel speeds are inputs (nd_inputs, nd_static); "
+                f"the {estimator.name.upper()} filter measures them.")  # fmt: skip
     if not hasattr(model, "wheel_speed_noise"):
         return (f"needs a model with a wheel_speed_noise; the {estimator.name} model has "
                 "none.")  # fmt: skip

@@ -282,8 +282,8 @@ def nll_settings(
 ) -> dict:  # fmt: skip
     """The NLL options of `vke tune` after defaults.
 
-    A filter whose wheel speeds are inputs (ND) gets `ROBUST_ND_NLL` by default; any other
-    the Gaussian likelihood on raw data.
+    A filter whose wheel speeds are inputs (nd_inputs, nd_static) gets `ROBUST_ND_NLL` by
+    default; any other the Gaussian likelihood on raw data.
 
     Args:
         estimator: a registered name or an estimator with a design model.
