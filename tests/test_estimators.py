@@ -141,7 +141,8 @@ def test_one_tuning_step_of_the_user_estimator(registered, record):
     result = fit(registered.model, trainables, loss, batch, steps=1, progress=False,
                  gradient="forward")  # fmt: skip
     assert result.ok and result.steps == 1 and np.isfinite(result.final_loss)
-    assert float(result.params.Q[9, 9]) != float(registered.model.Q[9, 9])  # it moved
+    lam = trainables[0].index  # lambda's diagonal entry of Q
+    assert float(result.params.Q[lam]) != float(registered.model.Q[lam])  # it moved
 
 
 def test_tree_at_on_a_registered_estimator_is_an_estimator(record):

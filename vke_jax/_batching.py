@@ -12,6 +12,8 @@ settles the fixed point in one round. To trace and lower the ND filter program v
 import jax
 import jax.numpy as jnp
 
+from ._checks import is_concrete, is_key_array
+
 
 def batched_like(values, inputs):
     """`values` with each array batched wherever (under `jax.vmap`) an array in `inputs` is.
@@ -33,16 +35,11 @@ def batched_like(values, inputs):
         >>> jax.vmap(lambda z: batched_like(x0, z) + 0 * z)(jnp.ones(3)).tolist()
         [[1.0, 2.0], [1.0, 2.0], [1.0, 2.0]]
     """
-    leaves = jax.tree.leaves(inputs)
-    if not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+    if is_concrete(inputs):
         return values
     never = jnp.zeros((), bool)
-    for leaf in leaves:
-        if isinstance(leaf, jax.Array) and leaf.size and not _is_key(leaf):
+    for leaf in jax.tree.leaves(inputs):
+        if isinstance(leaf, jax.Array) and leaf.size and not is_key_array(leaf):
             first = jnp.ravel(leaf)[0]
             never = never & (first == first)  # False, batched if the leaf is
     return jax.tree.map(lambda v: jnp.where(never, jnp.zeros_like(v), v), values)
-
-
-def _is_key(leaf) -> bool:
-    return jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)

@@ -11,6 +11,11 @@ import numpy as np
 from ._types import Array, ArrayLike, Float
 
 
+def is_key_array(leaf) -> bool:
+    """Whether leaf is an array of typed PRNG keys (`jax.random.key`)."""
+    return isinstance(leaf, jax.Array) and jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)
+
+
 def is_concrete(value) -> bool:
     """True when `value` holds data that Python can inspect (not a tracer)."""
     leaves = jax.tree_util.tree_leaves(value)

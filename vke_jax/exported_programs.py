@@ -53,6 +53,8 @@ import jax
 import numpy as np
 from jax._src.lax.lax import _convert_element_type
 
+from ._checks import is_key_array
+
 _log = logging.getLogger(__name__)
 _FORMAT = 1  # the file layout below; a change makes earlier files misses
 # Packages whose types may appear in a cached program's arguments: the package's own source
@@ -128,13 +130,9 @@ def _describe_nodes(treedef) -> str | None:
     return "|".join(parts)
 
 
-def _is_key(leaf) -> bool:
-    return isinstance(leaf, jax.Array) and jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)
-
-
 def _aval(leaf) -> jax.ShapeDtypeStruct:
     """The traced input an array leaf becomes (PRNG keys travel as their raw data)."""
-    if _is_key(leaf):
+    if is_key_array(leaf):
         leaf = jax.random.key_data(leaf)
     weak = bool(getattr(leaf, "weak_type", False))
     return jax.ShapeDtypeStruct(np.shape(leaf), leaf.dtype, weak_type=weak)
@@ -171,7 +169,7 @@ def program_key(fn: Callable, args) -> str | None:
     described = []
     for leaf in leaves:
         if eqx.is_array(leaf):
-            kind = str(leaf.dtype) if _is_key(leaf) else ""
+            kind = str(leaf.dtype) if is_key_array(leaf) else ""
             described.append(f"array{kind}{_aval(leaf)}")
         elif isinstance(leaf, _PLAIN_LEAVES):
             described.append(f"{type(leaf).__name__}:{leaf!r}")
@@ -210,7 +208,7 @@ class _Stored(NamedTuple):
 
 
 def _export(fn, dynamic, static, treedef) -> tuple[bytearray, object]:
-    keys = [_is_key(leaf) for leaf in dynamic]
+    keys = [is_key_array(leaf) for leaf in dynamic]
     impls = [jax.random.key_impl(x) if k else None for x, k in zip(dynamic, keys, strict=True)]
     template = []
 
@@ -281,7 +279,7 @@ class PersistentProgram:
         # that feeding an output back (a log's filter state, piece after piece) is the
         # same compiled program and not a second compile for another input placement.
         device = jax.devices()[0]
-        raw = [jax.device_put(jax.random.key_data(x) if _is_key(x) else x, device)
+        raw = [jax.device_put(jax.random.key_data(x) if is_key_array(x) else x, device)
                for x in jax.tree.leaves(arrays)]  # fmt: skip
         return stored.output(stored.call(*raw))
 
