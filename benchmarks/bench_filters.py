@@ -49,7 +49,8 @@ def programs(traj):
         return run.estimate, run.diverged
 
     def reproduction(key):
-        return _estimate_all(traj, jnp.asarray(E), key, thesis, None)
+        return _estimate_all(traj, jnp.asarray(E), vke.sample_sensors(traj, key=key), thesis,
+                             None)  # fmt: skip
 
     return {"ls": ls, "nd": nd, "reproduction": reproduction}
 

@@ -60,8 +60,8 @@ def _fresh_programs(monkeypatch):
 
     # Called while tracing only: once per trace of the estimators, a few times (diffrax's
     # own traces) per trace of the plant's solve.
-    monkeypatch.setattr(reproduction, "sample_sensors",
-                        counted("estimators", reproduction.sample_sensors))  # fmt: skip
+    monkeypatch.setattr(reproduction, "_estimate_all",
+                        counted("estimators", reproduction._estimate_all))  # fmt: skip
     monkeypatch.setattr(plant, "plant_vector_field", counted("plant", plant.plant_vector_field))
     return traced
 

@@ -187,14 +187,15 @@ def test_forward_runs_are_the_same_program_without_the_checkpoints():
 
     traj = simulate(VehicleParams(), BurckhardtParams(), ThesisManeuver(), rate=100.0,
                     duration=0.3)  # fmt: skip
-    e, keys = jax.numpy.asarray([0.5]), jax.vmap(jax.random.key)(jax.numpy.arange(2))
+    e = jax.numpy.asarray([0.5])
+    z = reproduction._sensor_noise(traj, jax.vmap(jax.random.key)(jax.numpy.arange(2)))
     checkpointed = tuple(get_estimator(n).at_interval(0.01) for n in ("kinematic", "ls"))
     forward = tuple(for_forward_runs(est) for est in checkpointed)
     assert checkpointed[1].options.checkpoint and not forward[1].options.checkpoint
     assert forward[0] is checkpointed[0]  # no filter options: as it was
 
     def program(estimators):
-        return reproduction._program.lower(traj, e, keys, estimators, None).as_text()
+        return reproduction._program.lower(traj, e, z, estimators, None).as_text()
 
     def jaxpr(est):
         z = jax.numpy.zeros((traj.ts.shape[0], 5))

@@ -1,8 +1,9 @@
 """The thesis reproduction: every estimator, every offset, many noise seeds.
 
 The plant does not depend on the offset or the seed, so it is simulated once; the sensor
-noise (one key per seed) and each estimator's filter are `vmap`ped over seeds and offsets
-inside one `jit` per estimator, and the estimators' programs run side by side on threads.
+noise does not depend on the offset or the estimator, so it is drawn once (one key per seed,
+one small program); each estimator's filter is `vmap`ped over seeds and offsets inside one
+`jit` per estimator, and the estimators' programs run side by side on threads.
 
 Two integration modes of the same design models: "continuous-discrete" (the package
 default, `run_filter`) and "continuous" (the thesis' Kalman-Bucy form,
@@ -112,8 +113,18 @@ class Reproduction(eqx.Module):
                 if r.solve_stats is not None}  # fmt: skip
 
 
-def _estimate_all(traj, e, key, estimators, continuous):
-    z = sample_sensors(traj, key=key)
+@jax.jit
+def _sensor_noise(traj: Trajectory, keys) -> Float[Array, "S T 5"]:
+    """The noisy measurements of every seed (`sample_sensors`): (S, T, 5) from (S,) keys,
+    [rad/s, rad/s, rad/s, m/s^2, m/s^2].
+
+    Drawn once for all estimators, in a program of its own: drawn inside each estimator's
+    program, the PRNG's unrolled rounds were about a fifth of the code XLA compiled for it
+    (the same numbers either way, bit for bit)."""
+    return jax.vmap(lambda key: sample_sensors(traj, key=key))(keys)
+
+
+def _estimate_all(traj, e, z, estimators, continuous):
     out = {}
     for est in estimators:
         run = est.run_record(traj, z, e, continuous=continuous)
@@ -125,10 +136,10 @@ def _estimate_all(traj, e, key, estimators, continuous):
 # Module-level, with the estimators as arguments: a second `reproduce` of the same sizes
 # reuses the compiled program (a jit of a closure made inside `reproduce` recompiled on
 # every call), and a later process its traced program (`persistent_program`).
-def _estimate_grid(traj, e, keys, estimators, continuous):
+def _estimate_grid(traj, e, z, estimators, continuous):
     per_seed = jax.vmap(_estimate_all, in_axes=(None, None, 0, None, None))
     return jax.vmap(per_seed, in_axes=(None, 0, None, None, None))(
-        traj, e, keys, estimators, continuous
+        traj, e, z, estimators, continuous
     )
 
 
@@ -197,7 +208,7 @@ def reproduce(
     vehicle = VehicleParams() if vehicle is None else vehicle
     traj = simulate(vehicle, tire, ThesisManeuver(), rate=rate, duration=duration)
     e = jnp.asarray(offsets, float)
-    keys = jax.vmap(jax.random.key)(jnp.arange(seeds))
+    z = _sensor_noise(traj, jax.vmap(jax.random.key)(jnp.arange(seeds)))
 
     say(f"compiling and running {len(offsets)} offsets x {seeds} seeds x "
         f"{len(estimators)} estimators, {mode} mode (one program per estimator)")  # fmt: skip
@@ -206,9 +217,9 @@ def reproduce(
     # One program per estimator, on as many threads as there are cores: one program keeps
     # ~1.3 of 2 cores busy, and while one thread compiles (XLA frees the GIL) another
     # traces. Each estimator's numbers are those of one program of them all, bit for bit
-    # (the estimators share no operation but the sensor noise, drawn the same way in each).
+    # (the estimators share no operation; the sensor noise is an input of each).
     def run(est):
-        return jax.block_until_ready(_program(traj, e, keys, (est,), continuous))
+        return jax.block_until_ready(_program(traj, e, z, (est,), continuous))
 
     with ThreadPoolExecutor(max_workers=min(len(forward), usable_cores())) as pool:
         out = {name: runs for one in pool.map(run, forward) for name, runs in one.items()}
