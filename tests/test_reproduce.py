@@ -183,12 +183,13 @@ def test_forward_runs_are_the_same_program_without_the_checkpoints():
     from vke_jax.vehicle.maneuvers import ThesisManeuver
     from vke_jax.vehicle.params import BurckhardtParams, VehicleParams
     from vke_jax.vehicle.plant import simulate
+    from vke_jax.vehicle.sensors import sample_sensors_per_seed
     from vke_jax.workflows import reproduction
 
     traj = simulate(VehicleParams(), BurckhardtParams(), ThesisManeuver(), rate=100.0,
                     duration=0.3)  # fmt: skip
     e = jax.numpy.asarray([0.5])
-    z = reproduction._sensor_noise(traj, jax.vmap(jax.random.key)(jax.numpy.arange(2)))
+    z = sample_sensors_per_seed(traj, jax.vmap(jax.random.key)(jax.numpy.arange(2)))
     checkpointed = tuple(get_estimator(n).at_interval(0.01) for n in ("kinematic", "ls"))
     forward = tuple(for_forward_runs(est) for est in checkpointed)
     assert checkpointed[1].options.checkpoint and not forward[1].options.checkpoint

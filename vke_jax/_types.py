@@ -1,6 +1,6 @@
 """The few jaxtyping aliases used across vke_jax."""
 
-from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Key, PRNGKeyArray
 
 Scalar = Float[Array, ""]
 # Python ints are accepted wherever a float is (beartype does not apply the int -> float
@@ -14,6 +14,7 @@ __all__ = [
     "Bool",
     "Float",
     "Int",
+    "Key",
     "PRNGKeyArray",
     "RealLike",
     "Scalar",

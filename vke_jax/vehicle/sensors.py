@@ -11,7 +11,7 @@ import jax.numpy as jnp
 
 from .._checks import as_covariance
 from .._linalg import cholesky_unrolled
-from .._types import Array, ArrayLike, Float, PRNGKeyArray
+from .._types import Array, ArrayLike, Float, Key, PRNGKeyArray
 from .params import DEFAULT_R0
 from .plant import Trajectory
 
@@ -45,6 +45,30 @@ def sample_sensors(
     chol = cholesky_unrolled(R0)
     noise = jax.random.normal(key, clean.shape, dtype=clean.dtype) @ chol.T
     return clean + noise
+
+
+@jax.jit
+def sample_sensors_per_seed(traj: Trajectory, keys: Key[Array, " S"]) -> Float[Array, "S T 5"]:
+    """`sample_sensors` (default R0) for each of S keys, in one compiled program.
+
+    The same numbers as S calls of `sample_sensors`. Drawn once for a batch of records and
+    passed to the filters' programs, the PRNG's unrolled rounds are compiled once, not into
+    every filter program (about a fifth of the ND filter program's code).
+
+    Args:
+        traj: a simulated trajectory (T samples).
+        keys: (S,) typed PRNG keys (`jax.random.key`), one per seed.
+
+    Returns:
+        (S, T, 5) measurements [rad/s, rad/s, rad/s, m/s^2, m/s^2].
+
+    Example:
+        >>> import jax
+        >>> keys = jax.vmap(jax.random.key)(jax.numpy.arange(2))
+        >>> sample_sensors_per_seed(traj, keys).shape  # doctest: +SKIP
+        (2, 3001, 5)
+    """
+    return jax.vmap(lambda key: sample_sensors(traj, key=key))(keys)
 
 
 def check_smoothing_width(width: int) -> None:

@@ -30,7 +30,7 @@ from ..filters.continuous import ContinuousOptions, ContinuousStats, solve_failu
 from ..vehicle.maneuvers import ThesisManeuver
 from ..vehicle.params import BurckhardtParams, VehicleParams
 from ..vehicle.plant import Trajectory, simulate
-from ..vehicle.sensors import sample_sensors
+from ..vehicle.sensors import sample_sensors_per_seed
 from ..vehicle.tire import TireParams
 from .montecarlo.batch import check_offsets_seeds, check_speeds
 
@@ -111,17 +111,6 @@ class Reproduction(eqx.Module):
         runs = [self.runs[est.name] for est in self.estimators]
         return {est.name: r.solve_stats for est, r in zip(self.estimators, runs, strict=True)
                 if r.solve_stats is not None}  # fmt: skip
-
-
-@jax.jit
-def _sensor_noise(traj: Trajectory, keys) -> Float[Array, "S T 5"]:
-    """The noisy measurements of every seed (`sample_sensors`): (S, T, 5) from (S,) keys,
-    [rad/s, rad/s, rad/s, m/s^2, m/s^2].
-
-    Drawn once for all estimators, in a program of its own: drawn inside each estimator's
-    program, the PRNG's unrolled rounds were about a fifth of the code XLA compiled for it
-    (the same numbers either way, bit for bit)."""
-    return jax.vmap(lambda key: sample_sensors(traj, key=key))(keys)
 
 
 def _estimate_all(traj, e, z, estimators, continuous):
@@ -208,7 +197,8 @@ def reproduce(
     vehicle = VehicleParams() if vehicle is None else vehicle
     traj = simulate(vehicle, tire, ThesisManeuver(), rate=rate, duration=duration)
     e = jnp.asarray(offsets, float)
-    z = _sensor_noise(traj, jax.vmap(jax.random.key)(jnp.arange(seeds)))
+    # Drawn once for every estimator's program (`sample_sensors_per_seed`).
+    z = sample_sensors_per_seed(traj, jax.vmap(jax.random.key)(jnp.arange(seeds)))
 
     say(f"compiling and running {len(offsets)} offsets x {seeds} seeds x "
         f"{len(estimators)} estimators, {mode} mode (one program per estimator)")  # fmt: skip

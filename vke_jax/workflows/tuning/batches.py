@@ -16,7 +16,7 @@ from ...exported_programs import persistent_program
 from ...vehicle.maneuvers import AbstractManeuver, ThesisManeuver
 from ...vehicle.params import BurckhardtParams, VehicleParams
 from ...vehicle.plant import Trajectory, simulate
-from ...vehicle.sensors import sample_sensors
+from ...vehicle.sensors import sample_sensors_per_seed
 from .transforms import float_leaves_as_arrays
 
 
@@ -96,7 +96,7 @@ def tuning_batches(
 
     def batch(seeds):
         keys = jax.vmap(jax.random.key)(jnp.asarray(seeds))
-        z = jax.vmap(lambda k: sample_sensors(traj, key=k))(keys)
+        z = sample_sensors_per_seed(traj, keys)
         return TuningBatch(traj, z, jnp.full((len(seeds),), float(e)))
 
     return traj, batch(list(range(n_train))), batch(list(range(1000, 1000 + n_test)))
