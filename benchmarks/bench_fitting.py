@@ -28,13 +28,20 @@ from vke_jax.workflows.tuning import (
 )
 
 
-def _best(fn, repeats):
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+def _interleaved_best(fns, repeats):
+    """Best time [s] of each call over `repeats` interleaved rounds (one call of each per
+    round, after one untimed call of each): a drift of the machine's speed, which reaches
+    ~1.5x within an hour on the 2-core box, then hits the forward and the gradient alike
+    instead of biasing their ratio."""
+    for fn in fns:
         jax.block_until_ready(fn())
-        times.append(time.perf_counter() - start)
-    return min(times)
+    best = [float("inf")] * len(fns)
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            start = time.perf_counter()
+            jax.block_until_ready(fn())
+            best[i] = min(best[i], time.perf_counter() - start)
+    return best
 
 
 def _peak_bytes(compiled) -> float:
@@ -76,8 +83,8 @@ def measure(
     start = time.perf_counter()
     vag = jax.jit(value_and_grad).lower(theta, batch).compile()
     compile_s = time.perf_counter() - start
-    t_fwd = _best(lambda: fwd(theta, batch), repeats)
-    t_vag = _best(lambda: vag(theta, batch), repeats)
+    t_fwd, t_vag = _interleaved_best([lambda: fwd(theta, batch), lambda: vag(theta, batch)],
+                                     repeats)  # fmt: skip
     gib = 2.0**30
     return {"filter": filter_kind, "B": batch_size, "checkpoint": checkpoint,
             "gradient": gradient, "structured": structured, "grad_compile_s": compile_s,

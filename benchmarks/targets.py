@@ -21,7 +21,8 @@ again on the filled folder (warm), as a user would run them.
 5. Test suite <= 6 min: only with `--suite` (runs `pytest -m "not slow"`; never on a busy
    shared box).
 6. Growth: the ND pipeline's time for 2T (6 s) <= 2.1x T (3 s), and for 4B <= 4.2x B
-   (`vke montecarlo`, run time without compile).
+   (`vke montecarlo`, run time without compile; T and 2T in `--growth-rounds`
+   interleaved rounds, the best of each).
 
 Run:  python benchmarks/targets.py            (full sizes: a quiet machine, tens of minutes)
       python benchmarks/targets.py --small    (B = 32, a 20,001-row log, reproduce with
@@ -193,11 +194,18 @@ def target5(args, tmp, summary):
 
 def target6(args, tmp, summary):
     cache = os.path.join(tmp, "cache6")
-    t = montecarlo(tmp, cache, args.runs, "nd", 3.0)
-    t2 = montecarlo(tmp, cache, args.runs, "nd", 6.0)
-    b4 = montecarlo(tmp, cache, 4 * args.runs, "nd", 3.0)
-    for label, ratio, target in (("2T / T", t2["run_s"] / t["run_s"], 2.1),
-                                 ("4B / B", b4["run_s"] / t["run_s"], 4.2)):  # fmt: skip
+    # T and 2T in interleaved rounds, the best of each: between two runs the box's speed
+    # drifts by up to ~10%, as much as the margin of the 2.1x bound.
+    runs = {3.0: [], 6.0: []}
+    for _ in range(args.growth_rounds):
+        for duration, times in runs.items():
+            times.append(montecarlo(tmp, cache, args.runs, "nd", duration)["run_s"])
+    t, t2 = min(runs[3.0]), min(runs[6.0])
+    b4 = montecarlo(tmp, cache, 4 * args.runs, "nd", 3.0)["run_s"]
+    rounds = ", ".join(f"{b / a:.2f}" for a, b in zip(runs[3.0], runs[6.0], strict=True))
+    print(f"  ND pipeline run time: T {t:.1f} s, 2T {t2:.1f} s (best of {args.growth_rounds}; "
+          f"2T / T per round: {rounds}), 4B {b4:.1f} s")  # fmt: skip
+    for label, ratio, target in (("2T / T", t2 / t, 2.1), ("4B / B", b4 / t, 4.2)):
         line = (f"ND pipeline {label} (B = {args.runs}): {ratio:.2f}x (target <= {target}: "
                 f"{verdict(ratio, target, at_most=True)})")  # fmt: skip
         print("  " + line)
@@ -214,6 +222,8 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=16, help="ND filter program B (16)")
     parser.add_argument("--grad-batch", type=int, default=None, help="gradient B (64)")
     parser.add_argument("--suite", action="store_true", help="also time the test suite")
+    parser.add_argument("--growth-rounds", type=int, default=2,
+                        help="interleaved rounds of T and 2T for target 6 (2)")  # fmt: skip
     args = parser.parse_args()
     small = args.small
     args.runs = args.runs or (32 if small else 1024)
