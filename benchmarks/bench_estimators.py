@@ -19,6 +19,7 @@ Run:  python benchmarks/bench_estimators.py [--batch 16] [--seeds 8] [--repeats 
 """
 
 import argparse
+import functools
 import json
 import os
 import time
@@ -26,6 +27,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _timing import interleaved_best
 
 import vke_jax as vke
 from vke_jax.evaluation.metrics import rmse, window_mask
@@ -47,18 +49,6 @@ def compiled_cost_program(est, traj, B):
     start = time.perf_counter()
     compiled = jax.jit(jax.vmap(one)).lower(keys).compile()
     return compiled, keys, time.perf_counter() - start
-
-
-def interleaved_best(programs, repeats):
-    """Best run time [s] of each compiled program over `repeats` interleaved rounds (one
-    call of each per round), so that a change of the machine's load hits all alike."""
-    best = [np.inf] * len(programs)
-    for _ in range(repeats):
-        for i, (compiled, keys) in enumerate(programs):
-            start = time.perf_counter()
-            jax.block_until_ready(compiled(keys))
-            best[i] = min(best[i], time.perf_counter() - start)
-    return best
 
 
 def accuracy(est, traj, seeds, offsets):
@@ -130,7 +120,7 @@ def main():
         programs.append((compiled, keys))
         compile_times.append(compile_s)
         print(f"  compiled {est.name} in {compile_s:.1f} s", flush=True)
-    run_times = interleaved_best(programs, args.repeats)
+    run_times = interleaved_best([functools.partial(c, k) for c, k in programs], args.repeats)
     print(header + "\n" + "-" * len(header), flush=True)
     for est, compile_s, run_s in zip(ests, compile_times, run_times, strict=True):
         per_run = run_s / args.batch

@@ -16,6 +16,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+from _timing import interleaved_best
 
 import vke_jax as vk
 from vke_jax.workflows.tuning import (
@@ -26,22 +27,6 @@ from vke_jax.workflows.tuning import (
     preset_trainables,
     value_and_grad_of,
 )
-
-
-def _interleaved_best(fns, repeats):
-    """Best time [s] of each call over `repeats` interleaved rounds (one call of each per
-    round, after one untimed call of each): a drift of the machine's speed, which reaches
-    ~1.5x within an hour on the 2-core box, then hits the forward and the gradient alike
-    instead of biasing their ratio."""
-    for fn in fns:
-        jax.block_until_ready(fn())
-    best = [float("inf")] * len(fns)
-    for _ in range(repeats):
-        for i, fn in enumerate(fns):
-            start = time.perf_counter()
-            jax.block_until_ready(fn())
-            best[i] = min(best[i], time.perf_counter() - start)
-    return best
 
 
 def _peak_bytes(compiled) -> float:
@@ -83,8 +68,9 @@ def measure(
     start = time.perf_counter()
     vag = jax.jit(value_and_grad).lower(theta, batch).compile()
     compile_s = time.perf_counter() - start
-    t_fwd, t_vag = _interleaved_best([lambda: fwd(theta, batch), lambda: vag(theta, batch)],
-                                     repeats)  # fmt: skip
+    # Interleaved, after an untimed call of each: the box's drift stays out of the ratio.
+    t_fwd, t_vag = interleaved_best([lambda: fwd(theta, batch), lambda: vag(theta, batch)],
+                                    repeats, warmup=True)  # fmt: skip
     gib = 2.0**30
     return {"filter": filter_kind, "B": batch_size, "checkpoint": checkpoint,
             "gradient": gradient, "structured": structured, "grad_compile_s": compile_s,
