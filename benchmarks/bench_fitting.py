@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from _timing import interleaved_best
 
 import vke_jax as vk
+from vke_jax.vehicle.sensors import sample_sensors_per_seed
 from vke_jax.workflows.tuning import (
     TuningBatch,
     apply_unconstrained,
@@ -46,7 +47,7 @@ def measure(
 ) -> dict:
     traj = vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.ThesisManeuver())
     keys = jax.vmap(jax.random.key)(jnp.arange(batch_size))
-    z = jax.vmap(lambda k: vk.sample_sensors(traj, key=k))(keys)
+    z = sample_sensors_per_seed(traj, keys)
     batch = TuningBatch(traj, z, jnp.full((batch_size,), 0.5))
     est = vk.get_estimator(filter_kind)
     model = est.model

@@ -34,6 +34,7 @@ def measure(variant: str) -> str:
     jax.config.update("jax_enable_x64", True)
     import vke_jax as vk
     from vke_jax.filters.models.nd_wheel_states import NDWheelStateModel
+    from vke_jax.vehicle.sensors import sample_sensors_per_seed
     from vke_jax.workflows.tuning import (
         TuningBatch,
         apply_unconstrained,
@@ -49,7 +50,7 @@ def measure(variant: str) -> str:
     traj = vk.simulate(vk.VehicleParams(), vk.BurckhardtParams(), vk.ThesisManeuver(),
                        rate=200.0, duration=0.4)  # fmt: skip
     keys = jax.vmap(jax.random.key)(jnp.asarray([0, 1]))
-    z = jax.vmap(lambda k: vk.sample_sensors(traj, key=k))(keys)
+    z = sample_sensors_per_seed(traj, keys)
     batch = TuningBatch(traj, z, jnp.full((2,), 0.5))
     est = vk.get_estimator("nd")
     if variant == "no_splits":

@@ -11,6 +11,7 @@ import pytest
 
 import vke_jax as vk
 from vke_jax.evaluation.metrics import friction_curve_error, rmse, window_mask
+from vke_jax.vehicle.sensors import sample_sensors_per_seed
 from vke_jax.workflows.tuning import (
     ROBUST_ND_NLL,
     Trainable,
@@ -30,7 +31,7 @@ from vke_jax.workflows.tuning.transforms import _forward, _inverse
 
 def _batch(traj, seeds, e=0.5):
     keys = jax.vmap(jax.random.key)(jnp.asarray(seeds))
-    z = jax.vmap(lambda k: vk.sample_sensors(traj, key=k))(keys)
+    z = sample_sensors_per_seed(traj, keys)
     return TuningBatch(traj, z, jnp.full((len(seeds),), e))
 
 
