@@ -7,7 +7,7 @@ import pytest
 from scipy.stats import chi2
 
 from vke_jax.evaluation import consistency
-from vke_jax.filters.ekf import AbstractDesignModel, FilterOptions, run_filter
+from vke_jax.filters.ekf import AbstractDesignModel, FilterOptions, NeesReference, run_filter
 
 STEP = 0.1  # sample interval of the linear model [s]
 Q_DIAG = (0.1, 1.0)  # spectral densities of the noise on position and velocity
@@ -131,9 +131,21 @@ def test_anees_of_tuned_linear_kf_inside_bounds(key):
     def one(k):
         xs, zs = _simulate_truth(k, x0_mean, P0, T)
         res = run_filter(model, x0_mean, P0, ts, us, zs, options=options)
-        return consistency.nees(res.x - xs, res.P), res.nis
+        # The NEES inside the run (no covariance series), of both states and of v alone.
+        light = dict(options=FilterOptions(checkpoint=False))
+        both = run_filter(model, x0_mean, P0, ts, us, zs, **light,
+                          reference=NeesReference((0, 1), xs))  # fmt: skip
+        v = run_filter(model, x0_mean, P0, ts, us, zs, **light,
+                       reference=NeesReference((1,), xs[:, 1:]))  # fmt: skip
+        v_by_hand = consistency.nees(res.x[:, 1:] - xs[:, 1:],
+                                     consistency.select_covariance(res.P, (1,)))  # fmt: skip
+        return consistency.nees(res.x - xs, res.P), res.nis, both, v, v_by_hand
 
-    nees, nis = jax.vmap(one)(jax.random.split(key, runs))
+    nees, nis, both, v, v_by_hand = jax.vmap(one)(jax.random.split(key, runs))
+    assert both.P is None and both.nees.shape == (runs, T)
+    np.testing.assert_allclose(both.nees, nees, rtol=1e-12)
+    np.testing.assert_allclose(v.nees, v_by_hand, rtol=1e-12)
+    assert not np.allclose(v.nees, nees)
     anees = np.asarray(consistency.average_over_runs(nees))
     anis = np.asarray(consistency.average_over_runs(nis))
     nees_bounds, nis_bounds = consistency.chi2_bounds(runs, 2), consistency.chi2_bounds(runs, 1)
@@ -161,3 +173,16 @@ def test_anees_detects_a_mistuned_kf(key):
 
     anees = np.asarray(consistency.average_over_runs(jax.vmap(one)(jax.random.split(key, runs))))
     assert consistency.fraction_inside(anees, consistency.chi2_bounds(runs, 2)) < 0.5
+
+
+@pytest.mark.parametrize(
+    "states, columns, match",
+    [((), 1, "distinct state indices"), ((0, 0), 2, "distinct"), ((2,), 1, r"\[0, 2\)"),
+     ((0, 1), 3, r"shape \(T, k\) = \(4, 2\)")],
+)  # fmt: skip
+def test_bad_nees_reference_raises_before_running(states, columns, match):
+    ts = jnp.arange(4, dtype=float) * STEP
+    reference = NeesReference(states, jnp.zeros((4, columns)))
+    with pytest.raises(ValueError, match=match):
+        run_filter(_DoubleIntegrator(), jnp.zeros(2), jnp.eye(2), ts, jnp.zeros((4, 1)),
+                   jnp.zeros((4, 1)), reference=reference)  # fmt: skip

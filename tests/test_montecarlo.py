@@ -240,15 +240,16 @@ def test_compile_cache_is_bounded(monkeypatch):
 
 
 def test_program_estimators_options_and_leaves():
-    """Filter estimators run with full covariances and no checkpointing; float leaves of the
-    design models become float64 arrays (the ND-static model's too)."""
+    """Filter estimators run without full covariances (their NEES comes from inside the run)
+    and without checkpointing; float leaves of the design models become float64 arrays (the
+    ND-static model's too)."""
     from vke_jax.estimators import get_estimator
     from vke_jax.workflows.montecarlo.program import program_estimators
 
     nd, nd_static, kin = program_estimators(
         tuple(get_estimator(n) for n in ("nd", "nd_static", "kinematic"))
     )
-    assert nd.options.full_covariance and not nd.options.checkpoint
+    assert not nd.options.full_covariance and not nd.options.checkpoint
     assert nd.options.splits == get_estimator("nd").options.splits
     leaves = jax.tree.leaves(nd.model)
     assert all(isinstance(a, np.ndarray) and a.dtype == np.float64 for a in leaves)

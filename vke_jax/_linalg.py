@@ -51,6 +51,13 @@ def logdet_from_cholesky(L: Float[Array, "n n"]) -> Float[Array, ""]:
     return 2.0 * jnp.sum(jnp.log(jnp.diagonal(L)))
 
 
+def normalised_square(err: Float[Array, " n"], P: Float[Array, "n n"]) -> Float[Array, ""]:
+    """e^T P^-1 e by the unrolled Cholesky factor of sym(P) (NaN when P is not positive
+    definite): the NEES of an error e with covariance P."""
+    chol = cholesky_unrolled(symmetrize(P))
+    return err @ cho_solve_unrolled(chol, err[:, None])[:, 0]
+
+
 def symmetrize(P: Float[Array, "n n"]) -> Float[Array, "n n"]:
     """(P + P^T)/2: keeps rounding from making a covariance asymmetric."""
     return 0.5 * (P + P.T)

@@ -31,7 +31,13 @@ import numpy as np
 from .._constants import ESTIMATE_NAMES
 from .._types import Array, Float, ScalarLike
 from ..filters.continuous import ContinuousOptions, ContinuousStats, run_continuous_filter
-from ..filters.ekf import AbstractDesignModel, FilterOptions, FilterResult, run_filter
+from ..filters.ekf import (
+    AbstractDesignModel,
+    FilterOptions,
+    FilterResult,
+    NeesReference,
+    run_filter,
+)
 from ..filters.ekf import select_signals as _select
 from ..filters.models._record import sensor_record
 from ..vehicle.params import VehicleParams
@@ -232,6 +238,7 @@ class AbstractEstimator(eqx.Module):
         e: ScalarLike,
         *,
         continuous: ContinuousOptions | None = None,
+        nees: bool = False,
     ) -> EstimatorRun:
         """Run on a simulated record: sensor record z, thesis prior with offset e.
 
@@ -240,6 +247,10 @@ class AbstractEstimator(eqx.Module):
             z: (T, 5) sensor record [r, omega_f, omega_r, ax, ay].
             e: initial offset [m/s, m/s, rad/s] of vx, vy, r.
             continuous: run the continuous-time (Kalman-Bucy) form with these settings.
+            nees: have the run compute the NEES of `nees_states` against the plant's truth
+                at each sample (`result.nees`, read by `consistency.nees_nis_series`),
+                where the estimator can (a filter in discrete time); its covariances need
+                not be kept then. Ignored otherwise.
         """
         x0, P0 = self.offset_prior(e, traj, continuous=continuous is not None)
         return self.run(traj.ts, record_signals(traj, z), x0, P0, continuous=continuous)
@@ -374,6 +385,16 @@ class FilterEstimator(AbstractEstimator):
                 self.model, x0, P0, ts, u, y, **continuous.as_kwargs()
             )
         return self.as_run(result, stats)
+
+    def run_record(self, traj, z, e, *, continuous=None, nees=False):
+        if not (nees and self.nees_states) or continuous is not None:
+            return super().run_record(traj, z, e, continuous=continuous)
+        x0, P0 = self.offset_prior(e, traj)
+        u, y = self.select_signals(record_signals(traj, z))
+        reference = NeesReference(self.nees_states, self.truth_states(traj))
+        result = run_filter(self.model, x0, P0, traj.ts, u, y, options=self.options,
+                            reference=reference)  # fmt: skip
+        return self.as_run(result)
 
     def as_run(self, result: FilterResult, stats: ContinuousStats | None = None) -> EstimatorRun:
         """The `EstimatorRun` of a filter result: outputs mapped onto `ESTIMATE_NAMES`."""

@@ -29,14 +29,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._constants import ESTIMATE_NAMES
-from .._linalg import cho_solve_unrolled, cholesky_unrolled, symmetrize
+from .._linalg import normalised_square
 from .._types import Array, ArrayLike, Bool, Float, ScalarLike
 
 
 def nees_step(err: Float[Array, " n"], P: Float[Array, "n n"]) -> Float[Array, ""]:
     """e^T P^-1 e at one sample (Cholesky solve; NaN when P is not positive definite)."""
-    chol = cholesky_unrolled(symmetrize(P))
-    return err @ cho_solve_unrolled(chol, err[:, None])[:, 0]
+    return normalised_square(err, P)
 
 
 def nees(err: Float[Array, "T n"], P: Float[Array, "T n n"]) -> Float[Array, " T"]:
@@ -65,13 +64,16 @@ def nees_nis_series(est, run, traj) -> tuple[Float[Array, " T"], Float[Array, " 
     covariance; the NIS NaN for one without measurements.
 
     Args:
-        est: the estimator. run: its `EstimatorRun` on `traj` (T samples). traj: the true
+        est: the estimator. run: its `EstimatorRun` on `traj` (T samples), with full
+            covariances or its own NEES (`run_record(..., nees=True)`). traj: the true
             `Trajectory`.
     """
     nan = jnp.full(traj.ts.shape, jnp.nan)
     if not est.nees_states:
         return nan, nan
     res = run.result
+    if res.nees is not None:  # computed inside the run (`run_record(..., nees=True)`)
+        return res.nees, (res.nis if est.nis_dof else nan)
     index = est.nees_states
     truth = est.truth_states(traj)
     if index == tuple(range(res.x.shape[-1])):  # every state has a truth: no selection

@@ -33,7 +33,7 @@ import numpy as np
 
 from .._batching import batched_like
 from .._checks import check_covariance, check_finite, check_increasing, is_concrete
-from .._linalg import symmetrize
+from .._linalg import normalised_square, symmetrize
 from .._types import Array, ArrayLike, Bool, Float, Int
 from ._innovation import (
     MaskedMeasurement,
@@ -318,6 +318,8 @@ class FilterResult(eqx.Module):
         num_measured: (T,) how many entries of z were present.
         diverged: () whether the run diverged.
         diverged_index: () first sample where it did, or T when it did not.
+        nees: (T,) NEES of the reference states against their true values (`NeesReference`)
+            computed at each sample inside the run, or None without a reference.
     """
 
     ts: Float[Array, " T"]
@@ -333,6 +335,23 @@ class FilterResult(eqx.Module):
     num_measured: Int[Array, " T"]
     diverged: Bool[Array, ""]
     diverged_index: Int[Array, ""]
+    nees: Float[Array, " T"] | None = None
+
+
+class NeesReference(NamedTuple):
+    """True values of some states, for a NEES computed inside the run (`FilterResult.nees`).
+
+    With it a run need not return its (T, n, n) covariances for the NEES to be computed
+    afterwards: a Monte-Carlo batch then writes and reads a few numbers per sample instead.
+    The numbers are those of `consistency.nees` on the full covariances.
+
+    Attributes:
+        states: indices of the states with a truth (a tuple of ints, static).
+        truth: (T, k) their true values at the sample times.
+    """
+
+    states: tuple[int, ...]
+    truth: Float[Array, "T k"]
 
 
 def _rk4(f, x, h, k1):
@@ -585,6 +604,20 @@ def update(
     return x, P, prior.info
 
 
+def _check_reference(model, reference: NeesReference, T: int) -> None:
+    n, states = len(model.state_names), tuple(reference.states)
+    if (
+        not states
+        or len(set(states)) != len(states)
+        or not all(isinstance(i, int | np.integer) and 0 <= i < n for i in states)
+    ):
+        raise ValueError(f"NeesReference.states must be distinct state indices in [0, {n}) "
+                         f"of {list(model.state_names)}, got {states}.")  # fmt: skip
+    if np.shape(reference.truth) != (T, len(states)):
+        raise ValueError(f"NeesReference.truth must have shape (T, k) = ({T}, {len(states)}) "
+                         f"(one column per state), got {np.shape(reference.truth)}.")  # fmt: skip
+
+
 def _check_run_inputs(model, x0, P0, ts, us, zs) -> None:
     n, m = len(model.state_names), len(model.measurement_names)
     shapes = {"x0": np.shape(x0), "P0": np.shape(P0), "ts": np.shape(ts), "us": np.shape(us),
@@ -798,6 +831,7 @@ def run_steps(
     *,
     options: "FilterOptions | None" = None,
     valid: Bool[ArrayLike, " T"] | None = None,
+    reference: NeesReference | None = None,
 ) -> tuple[FilterState, FilterResult]:
     """`step` over a sequence of samples from a given state (a `lax.scan`); no checks.
 
@@ -807,38 +841,45 @@ def run_steps(
         ts: (T,) sample times [s]. us: (T, p) inputs. zs: (T, m) measurements (NaN missing).
         valid: (T,) False marks padding samples that leave the state unchanged (their rows
             of the result are to be dropped); None: all samples are real.
+        reference: true values of some states (T rows): the result's `nees` per sample.
 
     Returns:
         (the state after the last valid sample, the `FilterResult` of the T samples).
     """
     options = FilterOptions() if options is None else options
-    return _run_steps(model, state, ts, us, zs, options, valid, transition=False)[:2]
+    return _run_steps(model, state, ts, us, zs, options, valid, transition=False,
+                      reference=reference)[:2]  # fmt: skip
 
 
-def _run_steps(model, state, ts, us, zs, options, valid, *, transition):
+def _run_steps(model, state, ts, us, zs, options, valid, *, transition, reference=None):
     """`run_steps`, and with `transition` each sample's prediction (x_pred (T, n), P_pred
     (T, n, n), Phi (T, n, n): from the sample before to this one), else None."""
+    rows = None if reference is None else np.asarray(reference.states)
 
     def body(state, inp):
-        t, u, z, ok = inp
+        t, u, z, ok, truth = inp
         new, out, prediction = _step(model, state, t, u, z, options, transition=transition)
         if valid is not None:
             new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, state)
+        nees = None
+        if reference is not None:
+            nees = normalised_square(out.x[rows] - truth, out.P[rows[:, None], rows[None, :]])
         emitted = (out.x, jnp.diagonal(out.P), out.P if options.full_covariance else None,
                    out.outputs, out.outputs_std, out.info,
-                   prediction if transition else None)  # fmt: skip
+                   prediction if transition else None, nees)  # fmt: skip
         return new, emitted
 
     ts = jnp.asarray(ts, float)
     ok = jnp.ones(ts.shape, bool) if valid is None else jnp.asarray(valid, bool)
-    sequence = (ts, jnp.asarray(us, float), jnp.asarray(zs, float), ok)
+    truth = None if reference is None else jnp.asarray(reference.truth, float)
+    sequence = (ts, jnp.asarray(us, float), jnp.asarray(zs, float), ok, truth)
     # The carries the posterior decides, batched as the inputs are: the scan's batching
     # rule then settles in one round instead of several (`_batching`).
     x, P, diverged, index = batched_like(
         (state.x, state.P, state.diverged, state.diverged_index), (model, state, sequence)
     )
     state = state._replace(x=x, P=P, diverged=diverged, diverged_index=index)
-    state, (x, P_diag, P_full, y, y_std, info, prediction) = jax.lax.scan(
+    state, (x, P_diag, P_full, y, y_std, info, prediction, nees) = jax.lax.scan(
         jax.checkpoint(body) if options.checkpoint else body, state, sequence
     )
     result = FilterResult(
@@ -855,6 +896,7 @@ def _run_steps(model, state, ts, us, zs, options, valid, *, transition):
         num_measured=info.num_measured,
         diverged=state.diverged,
         diverged_index=state.diverged_index,
+        nees=nees,
     )
     return state, result, prediction
 
@@ -868,6 +910,7 @@ def run_filter(
     zs: Float[ArrayLike, "T m"],
     *,
     options: "FilterOptions | None" = None,
+    reference: NeesReference | None = None,
 ) -> FilterResult:
     """Run the continuous-discrete EKF over one record of samples.
 
@@ -883,6 +926,8 @@ def run_filter(
         us: (T, p) inputs at the sample times.
         zs: (T, m) measurements (NaN = missing).
         options: numerical settings (default `FilterOptions()`).
+        reference: the true values of some states (`NeesReference`, T rows): the result's
+            `nees` then holds their NEES at each sample, without `full_covariance`.
 
     Returns:
         A `FilterResult`.
@@ -902,9 +947,11 @@ def run_filter(
     """
     options = FilterOptions() if options is None else options
     _check_run_inputs(model, x0, P0, ts, us, zs)
+    if reference is not None:
+        _check_reference(model, reference, np.shape(ts)[0])
     model_bounds(model, options)
     T = np.shape(ts)[0]
     ts = jnp.asarray(ts, float)
     us = jnp.asarray(us, float)
     state = init_state(x0, P0, ts[0], us[0], never=T)
-    return run_steps(model, state, ts, us, zs, options=options)[1]
+    return run_steps(model, state, ts, us, zs, options=options, reference=reference)[1]

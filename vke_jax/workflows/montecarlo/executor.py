@@ -69,8 +69,8 @@ def monte_carlo(
         seeds: (B,) non-negative integer noise seeds (default 0, ..., B-1).
         estimators: estimator objects or registry names (`estimator_names()`), e.g.
             ("kinematic", "ls", "nd") or `get_estimator("nd").replace(model=..., options=...)`
-            for other design models or filter options. Filter estimators run with full
-            covariances (for the NEES) and without checkpointing (forward runs only).
+            for other design models or filter options. Filter estimators run without
+            checkpointing (forward runs only) and compute their NEES inside the run.
         maneuver: the manoeuvre (default `ThesisManeuver()`); with `batched_maneuver`
             every numeric leaf has a leading axis of B (one manoeuvre per run).
         vehicle, tire: true plant parameters (defaults: the thesis').

@@ -22,7 +22,7 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from ..._constants import ESTIMATE_NAMES
-from ...estimators import AbstractEstimator, FilterEstimator, for_forward_runs, truth_of
+from ...estimators import AbstractEstimator, for_forward_runs, truth_of
 from ...evaluation import consistency
 from ...evaluation.metrics import rmse, window_mask
 from ...vehicle.plant import initial_state, sample_times, simulate
@@ -93,9 +93,10 @@ class ChunkOutput(NamedTuple):
 def program_estimators(estimators: tuple[AbstractEstimator, ...]) -> tuple:
     """The estimators as the program runs them.
 
-    Filter estimators get full covariances (for the NEES), and no estimator's step is
-    checkpointed (`for_forward_runs`, the smoothed estimators' included): nothing is
-    differentiated here, where a checkpoint only costs tracing time.
+    No estimator's step is checkpointed (`for_forward_runs`, the smoothed estimators'
+    included): nothing is differentiated here, where a checkpoint only costs tracing time.
+    The filters compute their NEES inside the run (`_run_one`), so they keep no (T, n, n)
+    covariance series: that series was a sixth of the ND pipeline's run time.
     The design models' float leaves (arrays and Python floats) become float64 NumPy arrays,
     which fold into the executable as constants; integer and boolean leaves (iteration
     counts, switches) stay as they are, for the Python code that reads them.
@@ -103,8 +104,6 @@ def program_estimators(estimators: tuple[AbstractEstimator, ...]) -> tuple:
     out = []
     for est in estimators:
         est = for_forward_runs(est)
-        if isinstance(est, FilterEstimator):
-            est = est.replace(options=dataclasses.replace(est.options, full_covariance=True))
         if est.model is not None:
             est = est.replace(model=jax.tree.map(_as_float, est.model))
         out.append(est)
@@ -129,7 +128,7 @@ def _run_one(config: ProgramConfig, estimators, traj, e, seed):
     nan = jnp.full((), jnp.nan)
     metrics, series = {}, {}
     for est in estimators:
-        run = est.run_record(traj, z, e)
+        run = est.run_record(traj, z, e, nees=True)
         nees_t, nis_t = consistency.nees_nis_series(est, run, traj)
         err = run.estimate - truth
         reported = jnp.asarray([q in est.reported for q in ESTIMATE_NAMES])

@@ -1,6 +1,5 @@
 """Losses of the parameters of an estimator's design model: rmse, nll and nees."""
 
-import dataclasses
 from collections.abc import Mapping, Sequence
 
 import equinox as eqx
@@ -90,6 +89,8 @@ def student_t_nll(result, dof: float) -> Float[Array, " T"]:
 
 
 LOSS_KINDS = ("rmse", "nll", "nees", "anees", "consistency")
+# The losses that take the NEES of the states with a truth (their covariance, not the std).
+_NEES_KINDS = ("anees", "consistency")
 # The tolerances of the "consistency" loss's two terms, in log units: the ANEES target is a
 # factor 2 either side of the state count; the ANIS target is its 95% band over 1,000 runs
 # of 5 signals (1.96 sqrt(2 / (5 * 1000)) = 3.9% either side of 5) on >= 90% of the
@@ -103,7 +104,7 @@ ANIS_LOG_TOLERANCE = 0.013
 def _check_loss_arguments(kind, est, quantities, dof, wheel_speed_smoothing) -> None:
     if kind not in LOSS_KINDS:
         raise ValueError(f"loss must be one of {', '.join(LOSS_KINDS)}, got {kind!r}.")
-    if kind in ("anees", "consistency") and not (est.nees_states and est.nis_dof):
+    if kind in _NEES_KINDS and not (est.nees_states and est.nis_dof):
         raise ValueError(f"the {kind} loss needs states with a truth and measurements; "
                          f"{est.name} lacks them.")  # fmt: skip
     if dof is not None and (kind != "nll" or not np.isfinite(dof) or dof <= 0):
@@ -166,8 +167,6 @@ def make_loss(
     _check_loss_arguments(kind, est, quantities, dof, wheel_speed_smoothing)
     if options is not None:
         est = est.replace(options=options)
-    if kind in ("anees", "consistency"):  # the states' NEES takes their whole covariance
-        est = est.replace(options=dataclasses.replace(est.options, full_covariance=True))
     scales = {**DEFAULT_SCALES, **(scales or {})}
     if kind == "nees":  # an unobservable quantity has a NaN std (no NEES): left out
         quantities = [q for q in quantities if q not in getattr(est, "unobservable", ())]
@@ -219,13 +218,14 @@ class Loss(eqx.Module):
                 model = eqx.tree_at(
                     lambda m: m.wheel_speed_noise, model, model.wheel_speed_noise / width
                 )
-        run = est.replace(model=model).run_record(traj, z, e)
+        # The anees losses' NEES comes from inside the run: no (T, n, n) covariances kept.
+        run = est.replace(model=model).run_record(traj, z, e, nees=kind in _NEES_KINDS)
         mask = window_mask(traj.ts, self.window).astype(float)
         if kind == "nll":
             # Over the window: the first samples are dominated by the P0 = 1e6 prior.
             nll = -run.result.loglik if self.dof is None else student_t_nll(run.result, self.dof)
             return jnp.sum(mask * nll) / jnp.sum(mask)
-        if kind in ("anees", "consistency"):
+        if kind in _NEES_KINDS:
             nees, nis = consistency.nees_nis_series(est, run, traj)
             return jnp.stack([jnp.sum(mask * nees), jnp.sum(mask * nis)]) / jnp.sum(mask)
         idx = jnp.array([ESTIMATE_NAMES.index(q) for q in self.quantities])
@@ -243,7 +243,7 @@ class Loss(eqx.Module):
         if kind == "rmse":
             mse = jnp.mean(per_seed, axis=0)  # (k,) mean square error over seeds
             return jnp.mean(mse / jnp.array(self.scales) ** 2)
-        if kind in ("anees", "consistency"):
+        if kind in _NEES_KINDS:
             # The log of ANEES / n: a filter twice too confident costs what one twice too
             # cautious does, so manoeuvres on either side of consistency pull alike.
             anees, anis = jnp.mean(per_seed, axis=0)
