@@ -375,10 +375,13 @@ class FilterEstimator(AbstractEstimator):
         """(us (T, p), zs (T, m)) of the design model from named signals."""
         return _select(self.model, signals)
 
-    def run(self, ts, signals, x0, P0, *, continuous=None):
+    def run(self, ts, signals, x0, P0, *, continuous=None, reference=None):
+        """As `AbstractEstimator.run`; `reference` (a `NeesReference`, discrete time only):
+        the result's NEES of those states, computed inside the filter's scan."""
         u, y = self.select_signals(signals)
         if continuous is None:
-            result = run_filter(self.model, x0, P0, ts, u, y, options=self.options)
+            result = run_filter(self.model, x0, P0, ts, u, y, options=self.options,
+                                reference=reference)  # fmt: skip
             stats = None
         else:
             result, stats = run_continuous_filter(
@@ -390,11 +393,8 @@ class FilterEstimator(AbstractEstimator):
         if not (nees and self.nees_states) or continuous is not None:
             return super().run_record(traj, z, e, continuous=continuous)
         x0, P0 = self.offset_prior(e, traj)
-        u, y = self.select_signals(record_signals(traj, z))
         reference = NeesReference(self.nees_states, self.truth_states(traj))
-        result = run_filter(self.model, x0, P0, traj.ts, u, y, options=self.options,
-                            reference=reference)  # fmt: skip
-        return self.as_run(result)
+        return self.run(traj.ts, record_signals(traj, z), x0, P0, reference=reference)
 
     def as_run(self, result: FilterResult, stats: ContinuousStats | None = None) -> EstimatorRun:
         """The `EstimatorRun` of a filter result: outputs mapped onto `ESTIMATE_NAMES`."""
