@@ -72,8 +72,9 @@ def nees_nis_series(est, run, traj) -> tuple[Float[Array, " T"], Float[Array, " 
     if not est.nees_states:
         return nan, nan
     res = run.result
+    nis = res.nis if est.nis_dof else nan
     if res.nees is not None:  # computed inside the run (`run_record(..., nees=True)`)
-        return res.nees, (res.nis if est.nis_dof else nan)
+        return res.nees, nis
     index = est.nees_states
     truth = est.truth_states(traj)
     if index == tuple(range(res.x.shape[-1])):  # every state has a truth: no selection
@@ -81,7 +82,7 @@ def nees_nis_series(est, run, traj) -> tuple[Float[Array, " T"], Float[Array, " 
     else:
         err = res.x[:, jnp.asarray(index)] - truth
         cov = select_covariance(res.P, index)
-    return nees(err, cov), (res.nis if est.nis_dof else nan)
+    return nees(err, cov), nis
 
 
 def chi2_bounds(runs: int, dof: int, probability: float = 0.95) -> tuple[float, float]:

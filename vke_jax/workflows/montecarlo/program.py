@@ -96,7 +96,7 @@ def program_estimators(estimators: tuple[AbstractEstimator, ...]) -> tuple:
     No estimator's step is checkpointed (`for_forward_runs`, the smoothed estimators'
     included): nothing is differentiated here, where a checkpoint only costs tracing time.
     The filters compute their NEES inside the run (`_run_one`), so they keep no (T, n, n)
-    covariance series: that series was a sixth of the ND pipeline's run time.
+    covariance series (keeping it cost the ND pipeline 8% of its run time at 3 s, 18% at 6 s).
     The design models' float leaves (arrays and Python floats) become float64 NumPy arrays,
     which fold into the executable as constants; integer and boolean leaves (iteration
     counts, switches) stay as they are, for the Python code that reads them.
