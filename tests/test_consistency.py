@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from vke_jax.estimators import get_estimator
 from vke_jax.evaluation import consistency
+from vke_jax.filters.continuous import ContinuousOptions
 from vke_jax.filters.ekf import AbstractDesignModel, FilterOptions, NeesReference, run_filter
 
 STEP = 0.1  # sample interval of the linear model [s]
@@ -186,3 +188,13 @@ def test_bad_nees_reference_raises_before_running(states, columns, match):
     with pytest.raises(ValueError, match=match):
         run_filter(_DoubleIntegrator(), jnp.zeros(2), jnp.eye(2), ts, jnp.zeros((4, 1)),
                    jnp.zeros((4, 1)), reference=reference)  # fmt: skip
+
+
+def test_nees_reference_with_continuous_time_raises_before_running():
+    """The in-scan NEES is the discrete-time filter's: asking for it in continuous time is
+    an error that names the way out, not a reference silently ignored."""
+    nd = get_estimator("nd")
+    reference = NeesReference(nd.nees_states, jnp.zeros((4, len(nd.nees_states))))
+    with pytest.raises(ValueError, match="discrete time only; pass continuous=None"):
+        nd.run(jnp.arange(4, dtype=float) * STEP, {}, jnp.zeros(8), jnp.eye(8),
+               continuous=ContinuousOptions(), reference=reference)  # fmt: skip

@@ -378,6 +378,12 @@ class FilterEstimator(AbstractEstimator):
     def run(self, ts, signals, x0, P0, *, continuous=None, reference=None):
         """As `AbstractEstimator.run`; `reference` (a `NeesReference`, discrete time only):
         the result's NEES of those states, computed inside the filter's scan."""
+        if reference is not None and continuous is not None:
+            raise ValueError(
+                f"{self.name}: a NeesReference (the NEES inside the filter's scan) works in "
+                "discrete time only; pass continuous=None, or run in continuous time without "
+                "it and take the NEES afterwards (`consistency.nees_nis_series`)"
+            )
         u, y = self.select_signals(signals)
         if continuous is None:
             result = run_filter(self.model, x0, P0, ts, u, y, options=self.options,
