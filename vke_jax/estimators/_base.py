@@ -381,8 +381,9 @@ class FilterEstimator(AbstractEstimator):
         if reference is not None and continuous is not None:
             raise ValueError(
                 f"{self.name}: a NeesReference (the NEES inside the filter's scan) works in "
-                "discrete time only; pass continuous=None, or run in continuous time without "
-                "it and take the NEES afterwards (`consistency.nees_nis_series`)"
+                "discrete time only; pass continuous=None, or leave it out and take the NEES "
+                "from full covariances (`run_continuous_filter(..., full_covariance=True)`, "
+                "then `consistency.nees`)"
             )
         u, y = self.select_signals(signals)
         if continuous is None:
